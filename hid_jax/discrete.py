@@ -1,0 +1,386 @@
+"""One jitted training loop for every discrete-action method of the paper.
+
+    config = DiscreteConfig(rl="dqn", her_prob=0.8, hid="pchid", k_max=5)
+    trainer = make_train(env, config)
+    runner = jax.vmap(trainer.init)(seed_keys)          # seeds in parallel
+    runner, metrics = jax.jit(jax.vmap(trainer.chunk))(runner)   # eval_every iterations + an evaluation
+
+A method is a config: ``rl`` in {"dqn", "none"} (DQN = double DQN with a target
+network and epsilon-greedy), ``her_prob`` (0.8 = DQN+HER, "future" relabelling),
+``hid`` in {"none", "pchid", "pehid"} with ``test`` and ``k_max``, and, when both
+RL and HID are on, ``combine`` in {"joint", "average", "binary_ir",
+"continuous_ir"}.  One iteration is
+
+    rollout (num_envs episodes) -> relabel (all k-step pairs) -> TEST -> add to
+    buffers -> ``updates_per_iteration`` gradient steps (RL and HID)
+
+inside ``lax.scan``; ``chunk`` runs ``eval_every`` iterations and then a greedy
+evaluation on a fixed set of start states.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Callable, Dict, NamedTuple, Optional, Tuple
+
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+
+from envs.core import Discrete, GoalEnv, State
+from hid_jax import hid as hidlib
+from hid_jax import losses, replay
+from hid_jax.networks import Embedding, make_network
+from hid_jax.rollout import collect_episodes, first_success_step
+
+RL_CHOICES = ("dqn", "none")
+HID_CHOICES = ("none", "pchid", "pehid")
+COMBINE_CHOICES = ("joint", "average", "binary_ir", "continuous_ir")
+
+
+@dataclasses.dataclass(frozen=True)
+class DiscreteConfig:
+    # --- method
+    rl: str = "dqn"
+    her_prob: float = 0.0
+    hid: str = "none"
+    test: str = "interaction"
+    k_max: int = 1
+    combine: str = "joint"
+    hid_weight: float = 1.0  # joint: weight of the HID loss; average: weight w of the HID logits
+    ir_scale: float = 0.1  # intrinsic reward scale
+    # --- data
+    num_envs: int = 1  # episodes collected per iteration
+    num_iterations: int = 500
+    updates_per_iteration: int = 50
+    eval_every: int = 20  # iterations per chunk; an evaluation ends every chunk
+    # --- DQN
+    gamma: float = 0.9
+    lr: float = 1e-3
+    batch_size: int = 32
+    epsilon: float = 0.1
+    target_update_every: int = 100  # gradient steps
+    replay_transitions: int = 30_000
+    # --- HID
+    hid_lr: float = 3e-4
+    hid_batch_size: int = 32
+    hid_buffer_size: int = 50_000  # per k slot (PCHID) / merged (PEHID)
+    k_growth_threshold: float = 0.03
+    k_growth_window: int = 100
+    # --- RND TEST
+    rnd_threshold: float = 0.275
+    rnd_lr: float = 1e-3
+    # --- networks
+    hidden: Tuple[int, ...] = (256,)
+
+    def validate(self) -> None:
+        def bad(field, why):
+            raise ValueError(f"DiscreteConfig.{field} {why}, got {getattr(self, field)!r}")
+
+        if self.rl not in RL_CHOICES:
+            bad("rl", f"must be one of {RL_CHOICES}")
+        if self.hid not in HID_CHOICES:
+            bad("hid", f"must be one of {HID_CHOICES}")
+        if self.test not in hidlib.TESTS:
+            bad("test", f"must be one of {hidlib.TESTS}")
+        if self.combine not in COMBINE_CHOICES:
+            bad("combine", f"must be one of {COMBINE_CHOICES}")
+        if self.rl == "none" and self.hid == "none":
+            bad("hid", "must be set when rl is 'none' (nothing would learn)")
+        if not 0.0 <= self.her_prob <= 1.0:
+            bad("her_prob", "must be in [0, 1]")
+        if self.rl == "none" and self.her_prob > 0:
+            bad("her_prob", "needs rl='dqn' (HER relabels the RL replay)")
+        for f in ("k_max", "num_envs", "num_iterations", "updates_per_iteration", "eval_every", "batch_size",
+                  "hid_batch_size", "target_update_every", "k_growth_window"):
+            if int(getattr(self, f)) < 1:
+                bad(f, "must be >= 1")
+        if self.num_iterations % self.eval_every:
+            bad("num_iterations", f"must be a multiple of eval_every ({self.eval_every})")
+        if not 0.0 <= self.epsilon <= 1.0:
+            bad("epsilon", "must be in [0, 1]")
+
+    @property
+    def uses_rl(self) -> bool:
+        return self.rl == "dqn"
+
+    @property
+    def uses_hid(self) -> bool:
+        return self.hid != "none"
+
+    @property
+    def shared_network(self) -> bool:
+        """Joint training: one network trained by TD and HID losses."""
+        return self.uses_rl and self.uses_hid and self.combine == "joint"
+
+
+@struct.dataclass
+class Runner:
+    """The complete training state of one seed."""
+
+    q_params: Any
+    q_target: Any
+    q_opt: Any
+    hid_params: Any
+    hid_opt: Any
+    rnd_target: Any
+    rnd_params: Any
+    rnd_opt: Any
+    replay: Any
+    hid_buffer: Any
+    schedule: hidlib.KSchedule
+    key: jax.Array
+    iteration: jax.Array
+    gradient_steps: jax.Array
+
+
+class Trainer(NamedTuple):
+    init: Callable[[jax.Array], Runner]
+    chunk: Callable[[Runner], Tuple[Runner, Dict[str, jax.Array]]]
+    config: DiscreteConfig
+    num_chunks: int
+
+
+def _greedy(apply_scores):
+    def policy(params, obs, key):
+        del key
+        return jnp.argmax(apply_scores(params, obs), axis=-1).astype(jnp.int32)
+
+    return policy
+
+
+def _epsilon_greedy(apply_scores, epsilon, num_actions):
+    def policy(params, obs, key):
+        scores = apply_scores(params, obs)
+        k_coin, k_rand = jax.random.split(key)
+        b = scores.shape[0]
+        random_action = jax.random.randint(k_rand, (b,), 0, num_actions)
+        explore = jax.random.uniform(k_coin, (b,)) < epsilon
+        return jnp.where(explore, random_action, jnp.argmax(scores, axis=-1)).astype(jnp.int32)
+
+    return policy
+
+
+def make_train(env: GoalEnv, config: DiscreteConfig, eval_states: Optional[State] = None,
+               eval_budget: Optional[jax.Array] = None, eval_steps: Optional[int] = None) -> Trainer:
+    """Build ``init(key)`` and ``chunk(runner)`` for ``config`` on ``env``.
+
+    ``eval_states`` (a batched State) are the fixed evaluation starts; an episode
+    succeeds if greedy acting reaches the goal within ``eval_budget`` steps (per
+    state; default the episode length).  Default: 256 fresh starts from a fixed key.
+    """
+    config.validate()
+    space = env.spec.action_space
+    if not isinstance(space, Discrete):
+        raise ValueError(f"make_train (discrete) needs a Discrete action space, {env.name} has {space}")
+    if config.test == "ground_truth" and config.uses_hid and not hasattr(env, "steps_to"):
+        raise ValueError(f"test='ground_truth' needs env.steps_to, which {env.name} lacks")
+    n_act = space.n
+    c = config
+    t_len = env.spec.episode_length
+
+    if eval_states is None:
+        eval_states = jax.vmap(env.reset)(jax.random.split(jax.random.key(10_007), 256))
+    n_eval = eval_states.reward.shape[0]
+    if eval_budget is None:
+        eval_budget = jnp.full((n_eval,), t_len, jnp.int32)
+    eval_steps = int(eval_steps or int(jnp.max(eval_budget)))
+
+    net = make_network(env.name, n_act, c.hidden)
+    embed = Embedding()
+    q_tx = optax.adam(c.lr)
+    hid_tx = optax.adam(c.hid_lr)
+    rnd_tx = optax.adam(c.rnd_lr)
+    pchid = c.hid == "pchid"
+    num_slots = c.k_max if pchid else 1
+    replay_episodes = max(c.replay_transitions // t_len, c.num_envs)
+
+    # ---------------------------------------------------------------- acting
+    def hid_logits(params_q, params_hid, obs):
+        return net.apply(params_q if c.shared_network else params_hid, obs)
+
+    def act_scores(bundle, obs):
+        q_params, hid_params = bundle
+        if not c.uses_rl:
+            return net.apply(hid_params, obs)
+        q = net.apply(q_params, obs)
+        if c.uses_hid and c.combine == "average":
+            q = q + c.hid_weight * net.apply(hid_params, obs)
+        return q
+
+    behaviour = _epsilon_greedy(act_scores, c.epsilon, n_act)
+    greedy_act = _greedy(act_scores)
+    greedy_hid = _greedy(lambda bundle, obs: hid_logits(bundle[0], bundle[1], obs))
+
+    # ---------------------------------------------------------------- init
+    def init(key: jax.Array) -> Runner:
+        k_q, k_hid, k_rt, k_rp, k_ep, key = jax.random.split(key, 6)
+        example = env.reset(jax.random.key(0))
+        example_obs = jax.tree.map(lambda x: x[None], example.obs)
+        q_params = net.init(k_q, example_obs)
+        hid_params = net.init(k_hid, example_obs) if (c.uses_hid and not c.shared_network) else None
+        rnd_on = c.uses_hid and c.test == "rnd"
+        rnd_target = embed.init(k_rt, example_obs) if rnd_on else None
+        rnd_params = embed.init(k_rp, example_obs) if rnd_on else None
+        example_eps = collect_episodes(env, behaviour, (q_params, hid_params), k_ep, 1)
+        item = {
+            "sim": jax.tree.map(lambda x: x[0, 0], example_eps.sim),
+            "goal": example_eps.achieved[0, 0],
+            "action": example_eps.action[0, 0],
+            "k": jnp.zeros((), jnp.int32),
+        }
+        return Runner(
+            q_params=q_params if c.uses_rl or c.shared_network else None,
+            q_target=q_params if c.uses_rl else None,
+            q_opt=q_tx.init(q_params) if c.uses_rl else None,
+            hid_params=hid_params,
+            hid_opt=hid_tx.init(hid_params) if hid_params is not None else None,
+            rnd_target=rnd_target,
+            rnd_params=rnd_params,
+            rnd_opt=rnd_tx.init(rnd_params) if rnd_on else None,
+            replay=replay.episode_replay_init(example_eps, replay_episodes) if c.uses_rl else None,
+            hid_buffer=replay.item_buffer_init(item, num_slots, c.hid_buffer_size) if c.uses_hid else None,
+            schedule=hidlib.k_schedule_init(1 if pchid else c.k_max, c.k_growth_window),
+            key=key,
+            iteration=jnp.zeros((), jnp.int32),
+            gradient_steps=jnp.zeros((), jnp.int32),
+        )
+
+    # ---------------------------------------------------------------- relabel + TEST
+    def relabel_and_test(runner: Runner, episodes, key):
+        k_active = runner.schedule.k
+        cands = hidlib.make_candidates(env, episodes, c.k_max, k_active)
+        usable = cands.valid & ~cands.trivial
+        if c.test == "interaction":
+            passed = hidlib.interaction_test(env, greedy_hid, (runner.q_params, runner.hid_params), key, cands, c.k_max)
+        elif c.test == "rnd":
+            obs = hidlib.candidate_obs(env, cands)
+            novelty = hidlib.rnd_novelty(embed.apply, runner.rnd_target, runner.rnd_params, obs)
+            passed = hidlib.rnd_test(novelty, cands, c.rnd_threshold)
+        elif c.test == "ground_truth":
+            passed = hidlib.ground_truth_test(env, cands)
+        else:
+            passed = hidlib.one_step_test(cands)
+        accepted = usable & passed
+        metrics = {}
+        if hasattr(env, "steps_to"):
+            truth = hidlib.ground_truth_test(env, cands)
+            metrics.update(hidlib.test_quality(passed, truth, usable & (cands.k >= 2)))
+        per_k = jnp.sum(accepted[:, None] & (cands.k[:, None] == jnp.arange(1, c.k_max + 1)[None]), axis=0)
+        metrics["accepted_per_k"] = per_k.astype(jnp.float32)
+        items = {"sim": cands.sim, "goal": cands.goal, "action": cands.action, "k": cands.k}
+        slot = cands.k - 1 if pchid else jnp.zeros_like(cands.k)
+        buf = replay.item_buffer_add(runner.hid_buffer, items, slot, accepted)
+        return buf, metrics
+
+    # ---------------------------------------------------------------- one gradient step
+    def q_loss_fn(q_params, runner: Runner, batch: replay.Transitions, hid_obs, hid_action, hid_valid):
+        q = net.apply(q_params, batch.obs)
+        next_online = net.apply(q_params, batch.next_obs)
+        next_target = net.apply(runner.q_target, batch.next_obs)
+        reward = batch.reward
+        if c.uses_hid and c.combine in ("binary_ir", "continuous_ir"):
+            logits = net.apply(runner.hid_params, batch.obs)
+            reward = reward + losses.intrinsic_reward(logits, batch.action, c.combine.split("_")[0], c.ir_scale)
+        targets = losses.double_dqn_targets(reward, batch.terminal, c.gamma, next_online, next_target)
+        td = losses.td_loss(q, batch.action, targets)
+        hid_loss = jnp.zeros(())
+        if c.shared_network:
+            hid_loss = losses.hid_cross_entropy(net.apply(q_params, hid_obs), hid_action, hid_valid)
+        return td + c.hid_weight * hid_loss, (td, hid_loss)
+
+    def hid_loss_fn(hid_params, obs, action, valid):
+        return losses.hid_cross_entropy(net.apply(hid_params, obs), action, valid)
+
+    def rnd_loss_fn(rnd_params, rnd_target, obs, valid):
+        return losses.masked_mean(hidlib.rnd_novelty(embed.apply, rnd_target, rnd_params, obs), valid)
+
+    def gradient_step(runner: Runner, key):
+        k_rl, k_hid = jax.random.split(key)
+        metrics = {}
+        hid_loss = jnp.zeros(())
+        if c.uses_hid:
+            active = jnp.arange(num_slots) < (runner.schedule.k if pchid else num_slots)
+            items, valid = replay.item_buffer_sample(runner.hid_buffer, k_hid, c.hid_batch_size, active)
+            hid_obs = jax.vmap(env.observe)(items["sim"], items["goal"])
+            hid_action = items["action"]
+        if c.uses_rl:
+            batch = replay.episode_replay_sample(runner.replay, env, k_rl, c.batch_size, c.her_prob)
+            if c.shared_network:
+                args = (hid_obs, hid_action, valid)
+            else:
+                args = (batch.obs, batch.action, jnp.zeros((c.batch_size,), bool))
+            (_, (td, joint_hid)), grads = jax.value_and_grad(q_loss_fn, has_aux=True)(runner.q_params, runner, batch, *args)
+            updates, q_opt = q_tx.update(grads, runner.q_opt, runner.q_params)
+            q_params = optax.apply_updates(runner.q_params, updates)
+            steps = runner.gradient_steps + 1
+            q_target = jax.tree.map(
+                lambda t, p: jnp.where(steps % c.target_update_every == 0, p, t), runner.q_target, q_params
+            )
+            runner = runner.replace(q_params=q_params, q_opt=q_opt, q_target=q_target)
+            metrics["td_loss"] = td
+            hid_loss = joint_hid
+        if c.uses_hid and not c.shared_network:
+            hid_loss, grads = jax.value_and_grad(hid_loss_fn)(runner.hid_params, hid_obs, hid_action, valid)
+            updates, hid_opt = hid_tx.update(grads, runner.hid_opt, runner.hid_params)
+            runner = runner.replace(hid_params=optax.apply_updates(runner.hid_params, updates), hid_opt=hid_opt)
+        if c.uses_hid and c.test == "rnd":
+            rl, grads = jax.value_and_grad(rnd_loss_fn)(runner.rnd_params, runner.rnd_target, hid_obs, valid)
+            updates, rnd_opt = rnd_tx.update(grads, runner.rnd_opt, runner.rnd_params)
+            runner = runner.replace(rnd_params=optax.apply_updates(runner.rnd_params, updates), rnd_opt=rnd_opt)
+            metrics["rnd_loss"] = rl
+        if c.uses_hid:
+            metrics["hid_loss"] = hid_loss
+            if pchid:
+                # Only losses from real (non-empty-buffer) batches count towards convergence.
+                sched = hidlib.k_schedule_update(runner.schedule, hid_loss, c.k_max, c.k_growth_threshold)
+                sched = jax.tree.map(lambda new, old: jnp.where(valid[0], new, old), sched, runner.schedule)
+                runner = runner.replace(schedule=sched)
+        return runner.replace(gradient_steps=runner.gradient_steps + 1), metrics
+
+    # ---------------------------------------------------------------- one iteration
+    def iteration(runner: Runner, _):
+        key, k_roll, k_test, k_upd = jax.random.split(runner.key, 4)
+        runner = runner.replace(key=key)
+        episodes = collect_episodes(env, behaviour, (runner.q_params, runner.hid_params), k_roll, c.num_envs)
+        metrics = {"episode_return": jnp.mean(episodes.returns()), "episode_success": jnp.mean(episodes.success)}
+        if c.uses_rl:
+            runner = runner.replace(replay=replay.episode_replay_add(runner.replay, episodes))
+        if c.uses_hid:
+            buf, test_metrics = relabel_and_test(runner, episodes, k_test)
+            runner = runner.replace(hid_buffer=buf)
+            metrics.update(test_metrics)
+        runner, upd = jax.lax.scan(gradient_step, runner, jax.random.split(k_upd, c.updates_per_iteration))
+        metrics.update({name: jnp.mean(v) for name, v in upd.items()})
+        metrics["k"] = runner.schedule.k.astype(jnp.float32)
+        return runner.replace(iteration=runner.iteration + 1), metrics
+
+    def evaluate(runner: Runner) -> Dict[str, jax.Array]:
+        first = first_success_step(env, greedy_act, (runner.q_params, runner.hid_params), jax.random.key(0),
+                                   eval_states, eval_steps)
+        return {"eval_success": jnp.mean((first <= eval_budget).astype(jnp.float32))}
+
+    def chunk(runner: Runner):
+        runner, metrics = jax.lax.scan(iteration, runner, None, length=c.eval_every)
+        return runner, {"train": metrics, **evaluate(runner)}
+
+    return Trainer(init=init, chunk=chunk, config=c, num_chunks=c.num_iterations // c.eval_every)
+
+
+def run(trainer: Trainer, keys: jax.Array, on_chunk: Optional[Callable[[int, Dict], None]] = None):
+    """Train all seeds (``keys``, one per seed) in parallel; returns (runner, stacked metrics).
+
+    Host work happens only between jitted chunks (``on_chunk(i, metrics)``, e.g. a
+    progress display), never per environment step.
+    """
+    runner = jax.jit(jax.vmap(trainer.init))(keys)
+    chunk = jax.jit(jax.vmap(trainer.chunk))
+    history = []
+    for i in range(trainer.num_chunks):
+        runner, metrics = chunk(runner)
+        history.append(metrics)
+        if on_chunk is not None:
+            on_chunk(i, metrics)
+    stacked = jax.tree.map(lambda *xs: jnp.stack(xs, axis=1), *history)  # (seeds, chunks, ...)
+    return runner, stacked

@@ -1,0 +1,153 @@
+"""Hindsight Inverse Dynamics: k-step relabelling, the TESTs, and PCHID's growing K.
+
+For an episode s_0 .. s_L with actions a_0 .. a_{L-1}, the k-step HID candidate at
+``(t, k)`` is the pair ``(s_t, g' = m(s_{t+k})) -> a_t`` (valid when t + k <= L).
+A TEST decides whether the pair really *needs* k steps (the paper's TEST(k, s_t, g')):
+
+* ``interaction``: restore s_t, set goal g', roll the current greedy policy for up
+  to k - 1 steps; keep the pair only if the goal is not reached sooner.  All
+  candidates at once: batched ``env.restore`` under ``vmap``.
+* ``rnd``: a fixed random target net and a predictor trained on the pairs already
+  accepted; a k >= 2 pair is kept when its novelty (prediction error) is above a
+  threshold, i.e. it is unlike what shorter horizons have taught.
+* ``ground_truth``: the env's true shortest distance equals k (GridWorld BFS,
+  BitFlip Hamming distance).
+* ``one_step``: keep k = 1 only (the plain 1-step HID baseline).
+
+Every TEST also rejects a pair whose goal s_t already achieves (0 steps).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Callable, Dict, Optional, Tuple
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from envs.core import GoalEnv
+from hid_jax.rollout import Episodes, Policy, first_success_step
+
+TESTS = ("interaction", "rnd", "ground_truth", "one_step")
+
+
+@struct.dataclass
+class Candidates:
+    """All (episode, t, k) HID pairs of a batch of episodes, flattened to N = E*T*K rows."""
+
+    sim: Any  # (N, ...) s_t
+    goal: jax.Array  # (N, G) g' = m(s_{t+k})
+    action: jax.Array  # (N,) a_t
+    k: jax.Array  # (N,) int32 horizon, 1..k_max
+    valid: jax.Array  # (N,) bool: t + k <= L and k is in the active set
+    trivial: jax.Array  # (N,) bool: s_t already achieves g'
+
+
+def make_candidates(env: GoalEnv, episodes: Episodes, k_max: int, k_active: jax.Array) -> Candidates:
+    """Every k-step pair for k = 1..k_max; ``valid`` also requires ``k <= k_active``."""
+    e, t_len = episodes.action.shape
+    t = jnp.arange(t_len)[None, :, None]
+    k = jnp.arange(1, k_max + 1)[None, None, :]
+    future = jnp.minimum(t + k, t_len)  # (1, T, K)
+    ep = jnp.arange(e)[:, None, None]
+    goal = episodes.achieved[ep, future]  # (E, T, K, G)
+    valid = (t + k <= episodes.length[:, None, None]) & (k <= k_active)
+    shape = (e, t_len, k_max)
+    sim = jax.tree.map(lambda x: jnp.broadcast_to(x[:, :t_len, None], shape + x.shape[2:]), episodes.sim)
+    action = jnp.broadcast_to(episodes.action[:, :, None], shape)
+    achieved_t = jnp.broadcast_to(episodes.achieved[:, :t_len, None], goal.shape)
+    trivial = env.is_success(achieved_t, goal) > 0
+    flat = lambda x: x.reshape((-1,) + x.shape[3:])
+    return Candidates(
+        sim=jax.tree.map(flat, sim),
+        goal=flat(goal),
+        action=flat(action),
+        k=flat(jnp.broadcast_to(k, shape)).astype(jnp.int32),
+        valid=flat(jnp.broadcast_to(valid, shape)),
+        trivial=flat(trivial),
+    )
+
+
+def candidate_obs(env: GoalEnv, cands: Candidates) -> Dict[str, jax.Array]:
+    """Observations of s_t relabelled to g' (the HID network input)."""
+    return jax.vmap(env.observe)(cands.sim, cands.goal)
+
+
+# --------------------------------------------------------------------------- TESTs
+def interaction_test(env: GoalEnv, greedy: Policy, params: Any, key: jax.Array, cands: Candidates, k_max: int) -> jax.Array:
+    """Keep (s_t, g') as k-step if the greedy policy from s_t does not reach g' in < k steps."""
+    states = jax.vmap(env.restore)(cands.sim, cands.goal)
+    first = first_success_step(env, greedy, params, key, states, k_max - 1)
+    return first >= cands.k
+
+
+def ground_truth_test(env: GoalEnv, cands: Candidates) -> jax.Array:
+    """Keep (s_t, g') as k-step if the true shortest distance is exactly k."""
+    return jax.vmap(env.steps_to)(cands.sim, cands.goal) == cands.k
+
+
+def one_step_test(cands: Candidates) -> jax.Array:
+    return cands.k == 1
+
+
+def rnd_novelty(embed_apply: Callable, target_params: Any, predictor_params: Any, obs: Dict[str, jax.Array]) -> jax.Array:
+    """Per-row RND novelty: mean squared error between predictor and fixed target embeddings."""
+    target = jax.lax.stop_gradient(embed_apply(target_params, obs))
+    return jnp.mean((embed_apply(predictor_params, obs) - target) ** 2, axis=-1)
+
+
+def rnd_test(novelty: jax.Array, cands: Candidates, threshold: float) -> jax.Array:
+    """k = 1 pairs are kept; a k >= 2 pair is kept when its novelty exceeds ``threshold``."""
+    return (cands.k == 1) | (novelty > threshold)
+
+
+def test_quality(accepted: jax.Array, truth: jax.Array, considered: jax.Array) -> Dict[str, jax.Array]:
+    """Accuracy and recall of a TEST against ground truth over the ``considered`` rows."""
+    n = jnp.maximum(jnp.sum(considered), 1)
+    correct = jnp.sum((accepted == truth) & considered)
+    positives = jnp.sum(truth & considered)
+    hits = jnp.sum(accepted & truth & considered)
+    return {
+        "test_accuracy": correct / n,
+        "test_recall": hits / jnp.maximum(positives, 1),
+        "test_considered": jnp.sum(considered).astype(jnp.float32),
+    }
+
+
+# --------------------------------------------------------------------------- PCHID's K
+@struct.dataclass
+class KSchedule:
+    """Algorithm 1's growing K: add max(K) + 1 when the HID loss has converged.
+
+    ``losses`` is a ring of the last ``2 * window`` HID losses; convergence is
+    |mean(loss[-2w:-w]) - mean(loss[-w:])| < threshold (the paper: w = 100, 0.03),
+    checked once ``2 * window`` losses have been seen since K last grew.
+    """
+
+    k: jax.Array  # current K (int32)
+    losses: jax.Array  # (2 * window,)
+    count: jax.Array  # losses recorded since K last grew
+
+
+def k_schedule_init(k_start: int, window: int) -> KSchedule:
+    return KSchedule(k=jnp.asarray(k_start, jnp.int32), losses=jnp.zeros((2 * window,)), count=jnp.zeros((), jnp.int32))
+
+
+def k_schedule_update(sched: KSchedule, loss: jax.Array, k_max: int, threshold: float) -> KSchedule:
+    """Record one HID loss and grow K (up to ``k_max``) if the loss has flattened."""
+    n = sched.losses.shape[0]
+    window = n // 2
+    pos = sched.count % n
+    losses = sched.losses.at[pos].set(loss)
+    count = sched.count + 1
+    # Oldest-to-newest view of the ring.
+    order = (count + jnp.arange(n)) % n
+    ordered = losses[order]
+    older, newer = jnp.mean(ordered[:window]), jnp.mean(ordered[window:])
+    grow = (count >= n) & (jnp.abs(older - newer) < threshold) & (sched.k < k_max)
+    return KSchedule(
+        k=sched.k + grow.astype(jnp.int32),
+        losses=losses,
+        count=jnp.where(grow, 0, count),
+    )

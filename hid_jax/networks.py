@@ -1,0 +1,101 @@
+"""Policy / value networks over goal-env observation dicts (always batched).
+
+Every network maps a batched observation dict (``observation``, ``desired_goal``,
+optionally ``position``; leading batch axis) to one vector per row: action
+logits or Q-values for discrete tasks.  ``make_network`` picks the paper's
+choice for each environment: an MLP for BitFlip, a Value Iteration Network for
+GridWorld.
+"""
+
+from __future__ import annotations
+
+from typing import Dict, Sequence
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+Obs = Dict[str, jax.Array]
+
+
+def flat_features(obs: Obs) -> jax.Array:
+    """``[observation, desired_goal]`` flattened per row, as float32."""
+    b = obs["observation"].shape[0]
+    return jnp.concatenate([
+        obs["observation"].reshape(b, -1).astype(jnp.float32),
+        obs["desired_goal"].reshape(b, -1).astype(jnp.float32),
+    ], axis=-1)
+
+
+class MLP(nn.Module):
+    """ReLU MLP on ``[observation, desired_goal]`` (the authors' bit-flip net: one layer of 256)."""
+
+    num_outputs: int
+    hidden: Sequence[int] = (256,)
+
+    @nn.compact
+    def __call__(self, obs: Obs) -> jax.Array:
+        x = flat_features(obs)
+        for width in self.hidden:
+            x = nn.relu(nn.Dense(width)(x))
+        return nn.Dense(self.num_outputs)(x)
+
+
+class VIN(nn.Module):
+    """Value Iteration Network (Tamar et al. 2016) for GridWorld.
+
+    Input: the ``(H, W, 2)`` map image (obstacles, goal) plus the derived reward
+    map the authors fed (goal +9.98, free -0.02, obstacle -2), and the agent's
+    cell ``obs["position"]``.  ``iterations`` rounds of value iteration by
+    convolution, then the ``l_q`` Q-channels at the agent's cell go through a
+    linear layer to the 8 action outputs.
+    """
+
+    num_outputs: int = 8
+    l_h: int = 150
+    l_q: int = 10
+    iterations: int = 20
+
+    @nn.compact
+    def __call__(self, obs: Obs) -> jax.Array:
+        image = obs["observation"].astype(jnp.float32)
+        obstacle, goal = image[..., 0], image[..., 1]
+        reward_map = jnp.where(goal > 0, 9.98, jnp.where(obstacle > 0, -2.0, -0.02))
+        x = jnp.concatenate([image, reward_map[..., None]], axis=-1)
+        h = nn.Conv(self.l_h, (3, 3), padding="SAME", name="h")(x)
+        r = nn.Conv(1, (1, 1), padding="SAME", use_bias=False, name="r")(h)
+        q_from_r = nn.Conv(self.l_q, (3, 3), padding="SAME", use_bias=False, name="q_r")
+        q_from_v = nn.Conv(self.l_q, (3, 3), padding="SAME", use_bias=False, name="q_v")
+        qr = q_from_r(r)  # the reward term is the same every iteration
+        q = qr
+        for _ in range(self.iterations):
+            v = jnp.max(q, axis=-1, keepdims=True)
+            q = qr + q_from_v(v)
+        v = jnp.max(q, axis=-1, keepdims=True)
+        q = qr + q_from_v(v)
+        pos = obs["position"]
+        q_at = q[jnp.arange(q.shape[0]), pos[:, 0], pos[:, 1]]  # (B, l_q) attention on the agent's cell
+        return nn.Dense(self.num_outputs, use_bias=False, name="out")(q_at)
+
+
+class Embedding(nn.Module):
+    """MLP embedding used by the RND TEST (fixed random target and trained predictor)."""
+
+    features: int = 32
+    hidden: Sequence[int] = (256, 256)
+
+    @nn.compact
+    def __call__(self, obs: Obs) -> jax.Array:
+        x = flat_features(obs)
+        if "position" in obs:
+            x = jnp.concatenate([x, obs["position"].astype(jnp.float32)], axis=-1)
+        for width in self.hidden:
+            x = nn.relu(nn.Dense(width)(x))
+        return nn.Dense(self.features)(x)
+
+
+def make_network(env_name: str, num_actions: int, hidden: Sequence[int] = (256,)) -> nn.Module:
+    """The paper's network for ``env_name``: VIN for GridWorld, an MLP otherwise."""
+    if env_name == "GridWorld":
+        return VIN(num_outputs=num_actions)
+    return MLP(num_outputs=num_actions, hidden=tuple(hidden))

@@ -1,0 +1,134 @@
+"""Replay buffers as pure ``init / add / sample`` functions over pytrees (flashbax style).
+
+* :class:`EpisodeReplay` keeps whole episodes (for DQN and HER): sampling picks an
+  episode, a real step ``t`` and, with probability ``her_prob``, relabels the goal
+  to a future achieved goal of the same episode ("future" strategy, HER).
+* :class:`ItemBuffer` keeps ``num_slots`` independent ring buffers of flat items,
+  each insertion masked; PCHID uses one slot per k (B_1..B_K), PEHID one slot.
+
+Both store env ``sim`` pytrees rather than observations, and rebuild the
+observation for whatever goal is needed with ``env.observe``.  Written by hand
+rather than with flashbax: the masked, per-slot insertion and the episode-level
+HER sampling are a few lines here and would need wrappers around its buffers.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Dict, Tuple
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from envs.core import GoalEnv
+from hid_jax.rollout import Episodes
+
+
+# --------------------------------------------------------------------------- episodes
+@struct.dataclass
+class EpisodeReplay:
+    data: Episodes  # leading axis: capacity (episodes)
+    insert: jax.Array  # next slot to write
+    size: jax.Array  # filled episodes
+
+
+def episode_replay_init(example: Episodes, capacity: int) -> EpisodeReplay:
+    """An empty buffer of ``capacity`` episodes shaped like one row of ``example``."""
+    data = jax.tree.map(lambda x: jnp.zeros((capacity,) + x.shape[1:], x.dtype), example)
+    return EpisodeReplay(data=data, insert=jnp.zeros((), jnp.int32), size=jnp.zeros((), jnp.int32))
+
+
+def episode_replay_add(buf: EpisodeReplay, episodes: Episodes) -> EpisodeReplay:
+    capacity = buf.data.length.shape[0]
+    n = episodes.length.shape[0]
+    if n > capacity:
+        raise ValueError(f"adding {n} episodes to a replay of capacity {capacity}")
+    idx = (buf.insert + jnp.arange(n)) % capacity
+    data = jax.tree.map(lambda d, x: d.at[idx].set(x), buf.data, episodes)
+    return EpisodeReplay(data=data, insert=(buf.insert + n) % capacity, size=jnp.minimum(buf.size + n, capacity))
+
+
+@struct.dataclass
+class Transitions:
+    obs: Dict[str, jax.Array]
+    action: jax.Array
+    reward: jax.Array
+    next_obs: Dict[str, jax.Array]
+    terminal: jax.Array  # 1.0 where the next state achieves the (relabelled) goal and the env terminates there
+    goal: jax.Array
+
+
+def episode_replay_sample(buf: EpisodeReplay, env: GoalEnv, key: jax.Array, batch: int, her_prob: float) -> Transitions:
+    """Sample ``batch`` transitions; with prob ``her_prob`` relabel to a future achieved goal."""
+    k_ep, k_t, k_f, k_her = jax.random.split(key, 4)
+    ep = jax.random.randint(k_ep, (batch,), 0, jnp.maximum(buf.size, 1))
+    length = jnp.maximum(buf.data.length[ep], 1)
+    t = jnp.floor(jax.random.uniform(k_t, (batch,)) * length).astype(jnp.int32)
+    # future index in [t + 1, length]
+    future = t + 1 + jnp.floor(jax.random.uniform(k_f, (batch,)) * (length - t)).astype(jnp.int32)
+    relabel = jax.random.uniform(k_her, (batch,)) < her_prob
+    achieved = buf.data.achieved
+    goal = jnp.where(relabel[:, None], achieved[ep, future], buf.data.goal[ep])
+    sim_t = jax.tree.map(lambda x: x[ep, t], buf.data.sim)
+    sim_tp1 = jax.tree.map(lambda x: x[ep, t + 1], buf.data.sim)
+    next_achieved = achieved[ep, t + 1]
+    reward = env.compute_reward(next_achieved, goal)
+    success = env.is_success(next_achieved, goal)
+    terminal = success if env.terminate_on_success else jnp.zeros_like(success)
+    return Transitions(
+        obs=jax.vmap(env.observe)(sim_t, goal),
+        action=buf.data.action[ep, t],
+        reward=reward.astype(jnp.float32),
+        next_obs=jax.vmap(env.observe)(sim_tp1, goal),
+        terminal=terminal,
+        goal=goal,
+    )
+
+
+# --------------------------------------------------------------------------- flat items
+@struct.dataclass
+class ItemBuffer:
+    data: Any  # pytree, leading axes (num_slots, capacity)
+    insert: jax.Array  # (num_slots,)
+    size: jax.Array  # (num_slots,)
+
+
+def item_buffer_init(example_item: Any, num_slots: int, capacity: int) -> ItemBuffer:
+    """Empty ``num_slots`` ring buffers of ``capacity`` items shaped like ``example_item`` (no batch axis)."""
+    data = jax.tree.map(lambda x: jnp.zeros((num_slots, capacity) + jnp.shape(x), jnp.asarray(x).dtype), example_item)
+    zeros = jnp.zeros((num_slots,), jnp.int32)
+    return ItemBuffer(data=data, insert=zeros, size=zeros)
+
+
+def item_buffer_add(buf: ItemBuffer, items: Any, slot: jax.Array, mask: jax.Array) -> ItemBuffer:
+    """Insert the rows of ``items`` where ``mask``, row i into slot ``slot[i]`` (compacted, in order)."""
+    num_slots, capacity = buf.insert.shape[0], jax.tree.leaves(buf.data)[0].shape[1]
+    n = mask.shape[0]
+    if n > capacity:
+        raise ValueError(f"adding up to {n} items at once to a buffer of capacity {capacity}")
+    one_hot = (slot[:, None] == jnp.arange(num_slots)[None, :]) & mask[:, None]  # (n, num_slots)
+    rank = jnp.cumsum(one_hot, axis=0) - 1  # position among this add's items of the same slot
+    pos_in_slot = jnp.sum(jnp.where(one_hot, rank, 0), axis=1)
+    slot_c = jnp.clip(slot, 0, num_slots - 1)
+    index = (buf.insert[slot_c] + pos_in_slot) % capacity
+    row = jnp.where(mask, slot_c, num_slots)  # out of range -> dropped
+    data = jax.tree.map(lambda d, x: d.at[row, index].set(x, mode="drop"), buf.data, items)
+    added = jnp.sum(one_hot, axis=0).astype(jnp.int32)
+    return ItemBuffer(data=data, insert=(buf.insert + added) % capacity, size=jnp.minimum(buf.size + added, capacity))
+
+
+def item_buffer_sample(buf: ItemBuffer, key: jax.Array, batch: int, active_slots: jax.Array) -> Tuple[Any, jax.Array]:
+    """Sample uniformly over the union of the ``active_slots`` (bool mask (num_slots,)).
+
+    Returns ``(items, valid)``; ``valid`` is all-false while those slots are empty.
+    """
+    k_slot, k_idx = jax.random.split(key)
+    sizes = jnp.where(active_slots, buf.size, 0)
+    total = jnp.sum(sizes)
+    logits = jnp.where(sizes > 0, jnp.log(jnp.maximum(sizes, 1).astype(jnp.float32)), -jnp.inf)
+    logits = jnp.where(total > 0, logits, 0.0)
+    slot = jax.random.categorical(k_slot, logits, shape=(batch,))
+    idx = jnp.floor(jax.random.uniform(k_idx, (batch,)) * jnp.maximum(buf.size[slot], 1)).astype(jnp.int32)
+    items = jax.tree.map(lambda d: d[slot, idx], buf.data)
+    valid = jnp.broadcast_to(total > 0, (batch,))
+    return items, valid

@@ -1,0 +1,8 @@
+#!/usr/bin/env bash
+# Set up the virtual environment with the test extra and run the whole test suite on the CPU.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+HID_JAX_EXTRAS=test bash scripts/setup.sh
+venv="${HID_JAX_VENV:-.venv}"
+export JAX_PLATFORMS="${JAX_PLATFORMS:-cpu}"
+exec "$venv/bin/python" -m pytest -n 2 -q tests "$@"
