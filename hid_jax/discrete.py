@@ -276,8 +276,11 @@ def make_train(env: GoalEnv, config: DiscreteConfig, eval_states: Optional[State
 
     # ---------------------------------------------------------------- one gradient step
     def q_loss_fn(q_params, runner: Runner, batch: replay.Transitions, hid_obs, hid_action, hid_valid):
-        q = net.apply(q_params, batch.obs)
-        next_online = net.apply(q_params, batch.next_obs)
+        # One call of the online net on [obs, next_obs (, HID obs)]: fewer, larger kernels.
+        b = c.batch_size
+        parts = [batch.obs, batch.next_obs] + ([hid_obs] if c.shared_network else [])
+        online = net.apply(q_params, jax.tree.map(lambda *xs: jnp.concatenate(xs), *parts))
+        q, next_online = online[:b], online[b:2 * b]
         next_target = net.apply(runner.q_target, batch.next_obs)
         reward = batch.reward
         if c.uses_hid and c.combine in ("binary_ir", "continuous_ir"):
@@ -287,7 +290,7 @@ def make_train(env: GoalEnv, config: DiscreteConfig, eval_states: Optional[State
         td = losses.td_loss(q, batch.action, targets)
         hid_loss = jnp.zeros(())
         if c.shared_network:
-            hid_loss = losses.hid_cross_entropy(net.apply(q_params, hid_obs), hid_action, hid_valid)
+            hid_loss = losses.hid_cross_entropy(online[2 * b:], hid_action, hid_valid)
         return td + c.hid_weight * hid_loss, (td, hid_loss)
 
     def hid_loss_fn(hid_params, obs, action, valid):

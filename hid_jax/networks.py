@@ -41,6 +41,11 @@ class MLP(nn.Module):
         return nn.Dense(self.num_outputs)(x)
 
 
+def conv3x3(x: jax.Array, w: jax.Array) -> jax.Array:
+    """'SAME' 3x3 convolution, NHWC input and HWIO kernel."""
+    return jax.lax.conv_general_dilated(x, w, (1, 1), "SAME", dimension_numbers=("NHWC", "HWIO", "NHWC"))
+
+
 class VIN(nn.Module):
     """Value Iteration Network (Tamar et al. 2016) for GridWorld.
 
@@ -62,17 +67,21 @@ class VIN(nn.Module):
         obstacle, goal = image[..., 0], image[..., 1]
         reward_map = jnp.where(goal > 0, 9.98, jnp.where(obstacle > 0, -2.0, -0.02))
         x = jnp.concatenate([image, reward_map[..., None]], axis=-1)
-        h = nn.Conv(self.l_h, (3, 3), padding="SAME", name="h")(x)
-        r = nn.Conv(1, (1, 1), padding="SAME", use_bias=False, name="r")(h)
-        q_from_r = nn.Conv(self.l_q, (3, 3), padding="SAME", use_bias=False, name="q_r")
-        q_from_v = nn.Conv(self.l_q, (3, 3), padding="SAME", use_bias=False, name="q_v")
-        qr = q_from_r(r)  # the reward term is the same every iteration
+        # VIN's h = conv3x3(x; l_h channels) followed by the linear r = conv1x1(h; 1).
+        # Both are linear, so r = conv3x3(x; W_h @ W_r) + b_h @ W_r exactly: the same
+        # function of the same parameters (hence the same gradients), at 1/l_h of the cost.
+        c_in = x.shape[-1]
+        w_h = self.param("h_kernel", nn.initializers.lecun_normal(), (3, 3, c_in, self.l_h))
+        b_h = self.param("h_bias", nn.initializers.zeros, (self.l_h,))
+        w_r = self.param("r_kernel", nn.initializers.lecun_normal(), (1, 1, self.l_h, 1))
+        r = conv3x3(x, jnp.einsum("hwcl,lo->hwco", w_h, w_r[0, 0])) + b_h @ w_r[0, 0]
+        w_qr = self.param("q_r_kernel", nn.initializers.lecun_normal(), (3, 3, 1, self.l_q))
+        w_qv = self.param("q_v_kernel", nn.initializers.lecun_normal(), (3, 3, 1, self.l_q))
+        qr = conv3x3(r, w_qr)  # the reward term is the same every iteration
         q = qr
-        for _ in range(self.iterations):
+        for _ in range(self.iterations + 1):
             v = jnp.max(q, axis=-1, keepdims=True)
-            q = qr + q_from_v(v)
-        v = jnp.max(q, axis=-1, keepdims=True)
-        q = qr + q_from_v(v)
+            q = qr + conv3x3(v, w_qv)
         pos = obs["position"]
         q_at = q[jnp.arange(q.shape[0]), pos[:, 0], pos[:, 1]]  # (B, l_q) attention on the agent's cell
         return nn.Dense(self.num_outputs, use_bias=False, name="out")(q_at)

@@ -101,19 +101,20 @@ def item_buffer_init(example_item: Any, num_slots: int, capacity: int) -> ItemBu
 
 
 def item_buffer_add(buf: ItemBuffer, items: Any, slot: jax.Array, mask: jax.Array) -> ItemBuffer:
-    """Insert the rows of ``items`` where ``mask``, row i into slot ``slot[i]`` (compacted, in order)."""
+    """Insert the rows of ``items`` where ``mask``, row i into slot ``slot[i]`` (compacted, in order).
+
+    If one call brings more than ``capacity`` items for a slot, the last ``capacity`` are kept.
+    """
     num_slots, capacity = buf.insert.shape[0], jax.tree.leaves(buf.data)[0].shape[1]
-    n = mask.shape[0]
-    if n > capacity:
-        raise ValueError(f"adding up to {n} items at once to a buffer of capacity {capacity}")
     one_hot = (slot[:, None] == jnp.arange(num_slots)[None, :]) & mask[:, None]  # (n, num_slots)
-    rank = jnp.cumsum(one_hot, axis=0) - 1  # position among this add's items of the same slot
+    rank = jnp.cumsum(one_hot, axis=0) - 1  # position among this call's items of the same slot
     pos_in_slot = jnp.sum(jnp.where(one_hot, rank, 0), axis=1)
-    slot_c = jnp.clip(slot, 0, num_slots - 1)
-    index = (buf.insert[slot_c] + pos_in_slot) % capacity
-    row = jnp.where(mask, slot_c, num_slots)  # out of range -> dropped
-    data = jax.tree.map(lambda d, x: d.at[row, index].set(x, mode="drop"), buf.data, items)
     added = jnp.sum(one_hot, axis=0).astype(jnp.int32)
+    slot_c = jnp.clip(slot, 0, num_slots - 1)
+    keep = mask & (pos_in_slot >= added[slot_c] - capacity)
+    index = (buf.insert[slot_c] + pos_in_slot) % capacity
+    row = jnp.where(keep, slot_c, num_slots)  # out of range -> dropped
+    data = jax.tree.map(lambda d, x: d.at[row, index].set(x, mode="drop"), buf.data, items)
     return ItemBuffer(data=data, insert=(buf.insert + added) % capacity, size=jnp.minimum(buf.size + added, capacity))
 
 

@@ -1,0 +1,168 @@
+"""What every discrete-task experiment shares: run a set of methods over seeds, summarise, plot.
+
+An experiment script defines its config dataclass (typed CLI via
+:mod:`hid_jax.cli`), its methods (name -> ``DiscreteConfig`` overrides) and its
+figures (title -> method names); :func:`run_methods` trains each method with all
+seeds in parallel and returns per-method results in the ``summary.json`` schema.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from pathlib import Path
+from typing import Any, Callable, Dict, Mapping, Optional, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from hid_jax import runs
+from hid_jax.discrete import DiscreteConfig, make_train, run
+
+
+def select_methods(requested: str, methods: Mapping[str, Any], figures: Mapping[str, Sequence[str]]) -> list:
+    """Resolve ``--methods`` ("all", figure names and/or method names, comma-separated)."""
+    names: list = []
+    for part in [p.strip() for p in requested.split(",") if p.strip()]:
+        if part == "all":
+            chosen = list(methods)
+        elif part in figures:
+            chosen = list(figures[part])
+        elif part in methods:
+            chosen = [part]
+        else:
+            raise ValueError(f"--methods: unknown method or figure {part!r}; methods are {list(methods)}, "
+                             f"figures are {list(figures)}")
+        names += [n for n in chosen if n not in names]
+    if not names:
+        raise ValueError("--methods selects nothing")
+    return names
+
+
+def run_methods(env, method_configs: Mapping[str, DiscreteConfig], seeds: int, seed: int,
+                eval_states=None, eval_budget=None, eval_steps=None) -> Dict[str, Dict[str, Any]]:
+    """Train every method (all seeds in parallel under ``vmap``) with a live progress display.
+
+    Returns, per method, summary statistics plus raw curves (per seed) for plotting.
+    """
+    results: Dict[str, Dict[str, Any]] = {}
+    total_chunks = sum(c.num_iterations // c.eval_every for c in method_configs.values())
+    keys = jax.random.split(jax.random.key(seed), seeds)
+    with runs.Progress(total_chunks, "starting") as progress:
+        for name, config in method_configs.items():
+            trainer = make_train(env, config, eval_states, eval_budget, eval_steps)
+            start = time.time()
+
+            def on_chunk(i, metrics, name=name, config=config):
+                success = float(jnp.mean(metrics["eval_success"]))
+                ret = float(jnp.mean(metrics["train"]["episode_return"]))
+                k = float(jnp.mean(metrics["train"]["k"][:, -1]))
+                episodes = (i + 1) * config.eval_every * config.num_envs
+                progress.advance(f"ep {episodes}  eval success {success:.2f}  return {ret:.2f}  K {k:.0f}",
+                                 description=name)
+
+            _, metrics = run(trainer, keys, on_chunk)
+            jax.block_until_ready(metrics)
+            wall = time.time() - start
+            results[name] = summarise(env, config, metrics, wall, seeds)
+    return results
+
+
+def summarise(env, config: DiscreteConfig, metrics: Dict[str, Any], wall_clock_s: float, seeds: int) -> Dict[str, Any]:
+    """Summary numbers and curves of one method from ``run``'s stacked metrics."""
+    train = jax.tree.map(np.asarray, metrics["train"])  # (seeds, chunks, eval_every, ...)
+    flat = {k: v.reshape(v.shape[0], -1, *v.shape[3:]) for k, v in train.items()}  # (seeds, iterations, ...)
+    eval_success = np.asarray(metrics["eval_success"])  # (seeds, chunks)
+    episodes_per_iteration = config.num_envs
+    eval_x = (np.arange(eval_success.shape[1]) + 1) * config.eval_every * episodes_per_iteration
+    final = eval_success[:, -1]
+    env_steps = int(config.num_iterations * config.num_envs * env.spec.episode_length)
+    out: Dict[str, Any] = {
+        "success_mean": float(final.mean()),
+        "success_std": float(final.std()),
+        "seeds": seeds,
+        "env_steps": env_steps,
+        "episodes": int(config.num_iterations * config.num_envs),
+        "wall_clock_s": wall_clock_s,
+        "env_steps_per_s": env_steps * seeds / max(wall_clock_s, 1e-9),
+        "final_k_mean": float(flat["k"][:, -1].mean()),
+        "config": runs.to_jsonable(config),
+        "curves": {
+            "episodes": eval_x.tolist(),
+            "eval_success_per_seed": eval_success.tolist(),
+            "train_return_per_seed": flat["episode_return"].tolist(),
+            "train_success_per_seed": flat["episode_success"].tolist(),
+            "k_per_seed": flat["k"].tolist(),
+        },
+    }
+    # Training return over the last 100 episodes (the bit-flip figure's metric).
+    last_iters = max(1, int(np.ceil(100 / episodes_per_iteration)))
+    last = flat["episode_return"][:, -last_iters:].mean(axis=1)
+    out["return_last100_mean"] = float(last.mean())
+    out["return_last100_std"] = float(last.std())
+    for name in ("test_accuracy", "test_recall", "test_considered"):
+        if name in flat:
+            out["curves"][name + "_per_seed"] = flat[name].tolist()
+    if "test_accuracy" in flat:
+        considered = flat["test_considered"]
+        weight = np.maximum(considered.sum(), 1.0)
+        out["test_accuracy"] = float((flat["test_accuracy"] * considered).sum() / weight)
+        positives_weight = np.maximum(considered.sum(), 1.0)
+        out["test_recall"] = float((flat["test_recall"] * considered).sum() / positives_weight)
+    if "accepted_per_k" in flat:
+        out["accepted_per_k"] = flat["accepted_per_k"].sum(axis=1).mean(axis=0).tolist()
+    return out
+
+
+def curve(x, per_seed) -> Dict[str, list]:
+    arr = np.asarray(per_seed, dtype=np.float64)
+    return {"x": list(x), "mean": arr.mean(axis=0).tolist(), "std": arr.std(axis=0).tolist()}
+
+
+def smooth(per_seed, window: int) -> np.ndarray:
+    """Trailing moving average along the last axis (per seed)."""
+    arr = np.asarray(per_seed, dtype=np.float64)
+    if window <= 1:
+        return arr
+    kernel = np.ones(window) / window
+    padded = np.concatenate([np.repeat(arr[:, :1], window - 1, axis=1), arr], axis=1)
+    return np.stack([np.convolve(row, kernel, mode="valid") for row in padded])
+
+
+def write_outputs(run_dir: Path, experiment: str, config: Any, results: Dict[str, Dict[str, Any]],
+                  wall_clock_s: float, figures: Mapping[str, Dict[str, Any]]) -> Dict[str, Any]:
+    """summary.json (schema in :mod:`hid_jax.runs`), curves.json and one PNG per figure.
+
+    ``figures``: title -> {"file", "methods", "metric" ("eval_success" | "train_return" |
+    "test_accuracy" | "test_recall"), "reference" (method -> paper value), "smooth"}.
+    """
+    methods = {name: {k: v for k, v in r.items() if k != "curves"} for name, r in results.items()}
+    curves_out: Dict[str, Any] = {}
+    for title, fig in figures.items():
+        chosen = [m for m in fig["methods"] if m in results]
+        if not chosen:
+            continue
+        lines = {}
+        for m in chosen:
+            r = results[m]["curves"]
+            metric = fig["metric"]
+            if metric == "eval_success":
+                lines[m] = curve(r["episodes"], r["eval_success_per_seed"])
+            else:
+                key = {"train_return": "train_return_per_seed", "test_accuracy": "test_accuracy_per_seed",
+                       "test_recall": "test_recall_per_seed"}[metric]
+                if key not in r:
+                    continue
+                per_seed = smooth(r[key], fig.get("smooth", 1))
+                episodes_per_iteration = results[m]["episodes"] / per_seed.shape[1]
+                x = ((np.arange(per_seed.shape[1]) + 1) * episodes_per_iteration).tolist()
+                lines[m] = curve(x, per_seed)
+        if not lines:
+            continue
+        curves_out[title] = lines
+        ylabel = {"eval_success": "success rate", "train_return": "episode return",
+                  "test_accuracy": "TEST accuracy", "test_recall": "TEST recall"}[fig["metric"]]
+        runs.plot_curves(run_dir / fig["file"], title, "episodes", ylabel, lines, fig.get("reference"))
+    runs.write_json(run_dir / "curves.json", curves_out)
+    return runs.write_summary(run_dir, experiment, config, methods, wall_clock_s)

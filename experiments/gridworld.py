@@ -1,0 +1,157 @@
+"""GridWorld 16x16 (VIN maps): the paper's Fig. 3a-d and Fig. 5a.
+
+    python -m experiments.gridworld --preset quick          # a few minutes on a 2-core CPU
+    python -m experiments.gridworld --preset paper          # 500 episodes, 10 seeds, 1000 test maps
+
+Each method trains for ``episodes`` episodes (one new map each) and is evaluated
+every ``eval_every`` episodes on a fixed set of unseen maps: success = the greedy
+policy reaches the goal within twice the optimal path length (VIN's metric).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import sys
+import time
+from typing import Dict
+
+import jax
+import jax.numpy as jnp
+
+import envs
+from experiments import common
+from hid_jax import runs
+from hid_jax.cli import field, parse_config
+from hid_jax.discrete import DiscreteConfig
+
+PCHID5 = dict(hid="pchid", k_max=5)
+METHODS: Dict[str, dict] = {
+    # Fig. 3a: combined with DQN / DQN+HER by averaged outputs (weight 1)
+    "DQN": dict(rl="dqn"),
+    "DQN+HER": dict(rl="dqn", her_prob=0.8),
+    "PCHID-1+DQN": dict(rl="dqn", hid="pchid", k_max=1, combine="average"),
+    "PCHID-1+HER": dict(rl="dqn", her_prob=0.8, hid="pchid", k_max=1, combine="average"),
+    "PCHID-5+HER": dict(rl="dqn", her_prob=0.8, combine="average", **PCHID5),
+    # Fig. 3b-d: PCHID alone with each TEST
+    "PCHID ground truth": dict(rl="none", test="ground_truth", **PCHID5),
+    "PCHID interaction": dict(rl="none", test="interaction", **PCHID5),
+    "PCHID RND 0.25": dict(rl="none", test="rnd", rnd_threshold=0.25, **PCHID5),
+    "PCHID RND 0.275": dict(rl="none", test="rnd", rnd_threshold=0.275, **PCHID5),
+    "PCHID RND 0.30": dict(rl="none", test="rnd", rnd_threshold=0.30, **PCHID5),
+    "PCHID 1-step": dict(rl="none", hid="pchid", k_max=1, test="one_step"),
+    # Fig. 5a: combination strategies with DQN+HER (averaging is PCHID-5+HER above)
+    "PCHID-5+HER joint": dict(rl="dqn", her_prob=0.8, combine="joint", **PCHID5),
+    "PCHID-5+HER binary IR": dict(rl="dqn", her_prob=0.8, combine="binary_ir", **PCHID5),
+    "PCHID-5+HER continuous IR": dict(rl="dqn", her_prob=0.8, combine="continuous_ir", **PCHID5),
+}
+
+# Paper values at episode 480-500, read off the figures (shared/notes/reference-facts.md).
+FIGURES = {
+    "Fig 3a: comparison": {
+        "file": "fig3a_comparison.png", "metric": "eval_success",
+        "methods": ["DQN", "DQN+HER", "PCHID-1+DQN", "PCHID-1+HER", "PCHID-5+HER"],
+        "reference": {"DQN": 0.32, "DQN+HER": 0.38, "PCHID-1+DQN": 0.52, "PCHID-1+HER": 0.53, "PCHID-5+HER": 0.62},
+    },
+    "Fig 3b: TEST functions": {
+        "file": "fig3b_tests.png", "metric": "eval_success",
+        "methods": ["PCHID ground truth", "PCHID interaction", "PCHID RND 0.275", "PCHID 1-step"],
+        "reference": {"PCHID ground truth": 0.55, "PCHID interaction": 0.49, "PCHID RND 0.275": 0.37,
+                      "PCHID 1-step": 0.31},
+    },
+    "Fig 3c: TEST accuracy": {
+        "file": "fig3c_test_accuracy.png", "metric": "test_accuracy", "smooth": 20,
+        "methods": ["PCHID RND 0.25", "PCHID RND 0.275", "PCHID RND 0.30", "PCHID interaction"],
+        "reference": {"PCHID interaction": 0.99},
+    },
+    "Fig 3d: TEST recall": {
+        "file": "fig3d_test_recall.png", "metric": "test_recall", "smooth": 20,
+        "methods": ["PCHID RND 0.25", "PCHID RND 0.275", "PCHID RND 0.30", "PCHID interaction"],
+    },
+    "Fig 5a: combination strategies": {
+        "file": "fig5a_combination.png", "metric": "eval_success",
+        "methods": ["PCHID-5+HER joint", "PCHID-5+HER", "PCHID-5+HER binary IR", "PCHID-5+HER continuous IR"],
+        "reference": {"PCHID-5+HER joint": 0.60, "PCHID-5+HER": 0.62, "PCHID-5+HER binary IR": 0.44,
+                      "PCHID-5+HER continuous IR": 0.34},
+    },
+}
+FIGURE_KEYS = {"fig3a": "Fig 3a: comparison", "fig3b": "Fig 3b: TEST functions", "fig3c": "Fig 3c: TEST accuracy",
+               "fig5a": "Fig 5a: combination strategies"}
+
+
+@dataclasses.dataclass(frozen=True)
+class GridWorldExperiment:
+    out: str = field("runs/gridworld", "run folder (summary.json, curves.json, PNG plots)")
+    overwrite: bool = field(False, "reuse a non-empty run folder")
+    seeds: int = field(10, "seeds, trained in parallel under vmap")
+    seed: int = field(0, "base PRNG seed")
+    methods: str = field("all", "comma-separated method names or figure keys (" + ", ".join(FIGURE_KEYS) + ")")
+    size: int = field(16, "map size")
+    episodes: int = field(500, "training episodes per method (one new map each)")
+    envs_per_iteration: int = field(1, "episodes collected in parallel per iteration")
+    eval_every: int = field(20, "episodes between evaluations")
+    eval_maps: int = field(1000, "fixed unseen evaluation maps")
+    updates_per_episode: int = field(50, "gradient steps per collected episode (RL and HID each)")
+    hid_epsilon: float = field(0.1, "epsilon of the behaviour policy when PCHID acts alone")
+    preset: str = field("paper", "set by --preset")
+
+    def validate(self) -> None:
+        for name in ("seeds", "episodes", "eval_every", "eval_maps", "updates_per_episode", "envs_per_iteration"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
+        if self.episodes % (self.eval_every) or self.eval_every % self.envs_per_iteration:
+            raise ValueError(f"--episodes ({self.episodes}) must be a multiple of --eval-every ({self.eval_every}), "
+                             f"itself a multiple of --envs-per-iteration ({self.envs_per_iteration})")
+        common.select_methods(self.methods, METHODS, {k: FIGURES[v]["methods"] for k, v in FIGURE_KEYS.items()})
+        envs.make("GridWorld", size=self.size)  # validates the size
+
+
+PRESETS = {
+    "paper": {},
+    "quick": dict(out="runs/gridworld-quick", seeds=2, size=8, episodes=60, eval_every=20, eval_maps=200,
+                  updates_per_episode=10, methods="DQN+HER,PCHID-5+HER,PCHID interaction"),
+}
+
+
+def method_config(name: str, exp: GridWorldExperiment) -> DiscreteConfig:
+    overrides = dict(METHODS[name])
+    if overrides.get("rl") == "none":
+        overrides["epsilon"] = exp.hid_epsilon
+    iterations = exp.episodes // exp.envs_per_iteration
+    return DiscreteConfig(
+        num_envs=exp.envs_per_iteration, num_iterations=iterations,
+        eval_every=exp.eval_every // exp.envs_per_iteration,
+        updates_per_iteration=exp.updates_per_episode * exp.envs_per_iteration,
+        gamma=0.9, lr=1e-3, batch_size=32, target_update_every=100, replay_transitions=30_000,
+        hid_lr=3e-4, hid_batch_size=32, hid_buffer_size=50_000,
+        **overrides,
+    )
+
+
+def main(argv=None) -> dict:
+    exp = parse_config(GridWorldExperiment, PRESETS, argv, description=__doc__, prog="python -m experiments.gridworld")
+    run_dir = runs.prepare_run_dir(exp.out, exp.overwrite)
+    names = common.select_methods(exp.methods, METHODS, {k: FIGURES[v]["methods"] for k, v in FIGURE_KEYS.items()})
+    env = envs.make("GridWorld", size=exp.size)
+    eval_states = env.evaluation_set(exp.eval_maps)
+    budget = 2 * jax.vmap(env.optimal_steps)(eval_states)
+    start = time.time()
+    configs = {name: method_config(name, exp) for name in names}
+    results = common.run_methods(env, configs, exp.seeds, exp.seed, eval_states, budget, int(jnp.max(budget)))
+    summary = common.write_outputs(run_dir, "gridworld", exp, results, time.time() - start, FIGURES)
+    print_table(summary)
+    print(f"results in {run_dir}")
+    return summary
+
+
+def print_table(summary: dict) -> None:
+    refs = {m: v for fig in FIGURES.values() for m, v in fig.get("reference", {}).items()}
+    print(f"{'method':28s} {'success':>16s} {'paper':>6s} {'TEST acc':>8s} {'K':>4s} {'wall s':>7s}")
+    for name, r in summary["methods"].items():
+        acc = f"{r['test_accuracy']:.3f}" if "test_accuracy" in r else "-"
+        paper = f"{refs[name]:.2f}" if name in refs else "-"
+        print(f"{name:28s} {r['success_mean']:8.3f} +- {r['success_std']:.3f} {paper:>6s} {acc:>8s} "
+              f"{r['final_k_mean']:4.1f} {r['wall_clock_s']:7.1f}")
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])

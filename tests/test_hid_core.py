@@ -1,0 +1,245 @@
+"""HID core: k-step relabelling, the TESTs, buffers, PCHID's K, on hand-built cases with known answers."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import envs
+from envs.gridworld import ACTION_DELTAS, GridWorldSim, bfs_distances
+from hid_jax import hid as hidlib
+from hid_jax import replay
+from hid_jax.rollout import first_success_step, rollout_from
+
+E, N, S, W, SE = 2, 0, 1, 3, 6  # GridWorld action indices
+
+
+def open_room(env, position, goal):
+    """A map with only the border wall."""
+    s = env.config.size
+    idx = jnp.arange(s)
+    border = (idx[:, None] == 0) | (idx[:, None] == s - 1) | (idx[None, :] == 0) | (idx[None, :] == s - 1)
+    sim = GridWorldSim(obstacles=border, position=jnp.array(position, jnp.int32), goal=jnp.array(goal, jnp.int32))
+    return env.restore(sim)
+
+
+def _roll_actions(env, state, actions):
+    """Roll a fixed action sequence from a batch of one start state; returns Episodes."""
+    from hid_jax.rollout import Episodes
+
+    actions = jnp.asarray(actions, jnp.int32)
+
+    def step(s, a):
+        nxt = jax.vmap(env.step)(s, a[None])
+        return nxt, (s.sim, s.obs["achieved_goal"], a[None], nxt.reward, 1.0 - s.done)
+
+    last, (sims, achieved, acts, rewards, alive) = jax.lax.scan(step, state, actions)
+    bm = lambda x: jnp.swapaxes(x, 0, 1)
+    sims = jax.tree.map(lambda seq, fin: jnp.concatenate([bm(seq), fin[:, None]], axis=1), sims, last.sim)
+    achieved = jnp.concatenate([bm(achieved), last.obs["achieved_goal"][:, None]], axis=1)
+    length = jnp.full((1,), actions.shape[0], jnp.int32)
+    return Episodes(sim=sims, achieved=achieved, goal=state.obs["desired_goal"], action=bm(acts),
+                    reward=bm(rewards), length=length, success=jnp.zeros((1,)))
+
+
+def oracle_policy(env):
+    """Greedy w.r.t. true BFS distance: an optimal GridWorld policy."""
+
+    def policy(params, obs, key):
+        def one(image, pos, goal):
+            dist = bfs_distances(image[..., 0] > 0, goal)
+            nxt = jnp.clip(pos[None] + ACTION_DELTAS, 0, image.shape[0] - 1)
+            blocked = image[nxt[:, 0], nxt[:, 1], 0] > 0
+            nxt = jnp.where(blocked[:, None], pos[None], nxt)
+            return jnp.argmin(dist[nxt[:, 0], nxt[:, 1]]).astype(jnp.int32)
+
+        return jax.vmap(one)(obs["observation"], obs["position"], obs["desired_goal"])
+
+    return policy
+
+
+def stay_policy(params, obs, key):
+    """Never moves (always walks into the north wall from row 1)."""
+    return jnp.full(obs["position"].shape[:1], N, jnp.int32)
+
+
+@pytest.fixture(scope="module")
+def grid():
+    return envs.make("GridWorld", size=8)
+
+
+def test_candidates_of_a_straight_path(grid):
+    start = open_room(grid, (1, 1), (6, 6))
+    eps = _roll_actions(grid, jax.tree.map(lambda x: x[None], start), [E, E, E, E])
+    cands = hidlib.make_candidates(grid, eps, k_max=3, k_active=jnp.int32(3))
+    k = np.asarray(cands.k).reshape(4, 3)
+    goal = np.asarray(cands.goal).reshape(4, 3, 2)
+    valid = np.asarray(cands.valid).reshape(4, 3)
+    # (t, k) is valid iff t + k <= 4, and g' = m(s_{t+k}) = (1, 1 + t + k)
+    for t in range(4):
+        for kk in range(1, 4):
+            assert valid[t, kk - 1] == (t + kk <= 4)
+            if valid[t, kk - 1]:
+                assert tuple(goal[t, kk - 1]) == (1, 1 + t + kk)
+    assert (np.asarray(cands.action) == E).all()
+    # On a straight open path every valid pair truly needs k steps.
+    gt = np.asarray(hidlib.ground_truth_test(grid, cands)).reshape(4, 3)
+    assert (gt[valid]).all()
+    # k_active limits the candidates.
+    c1 = hidlib.make_candidates(grid, eps, k_max=3, k_active=jnp.int32(1))
+    assert (np.asarray(c1.valid).reshape(4, 3)[:, 1:] == False).all()
+
+
+def test_tests_on_a_detour(grid):
+    # E then S reaches (2, 2) from (1, 1): two steps taken, but one diagonal step suffices.
+    # E then W returns to the start: the 2-step goal is trivially achieved.
+    start = open_room(grid, (1, 1), (6, 6))
+    for actions, truth_k2, trivial_k2 in (([E, S], False, False), ([E, W], False, True), ([E, E], True, False)):
+        eps = _roll_actions(grid, jax.tree.map(lambda x: x[None], start), actions)
+        cands = hidlib.make_candidates(grid, eps, k_max=2, k_active=jnp.int32(2))
+        row = 1  # (t=0, k=2)
+        assert bool(cands.trivial[row]) == trivial_k2
+        assert bool(hidlib.ground_truth_test(grid, cands)[row]) == (truth_k2 and not trivial_k2)
+        oracle = hidlib.interaction_test(grid, oracle_policy(grid), None, jax.random.key(0), cands, 2)
+        assert bool(oracle[row]) == truth_k2
+        # A policy that never moves cannot solve anything sooner: it accepts every non-trivial pair.
+        lazy = hidlib.interaction_test(grid, stay_policy, None, jax.random.key(0), cands, 2)
+        assert bool(lazy[row]) == (not trivial_k2)
+        assert bool(hidlib.one_step_test(cands)[row]) is False
+
+
+def test_interaction_with_optimal_policy_equals_ground_truth(grid):
+    """Property: with an optimal policy, Interaction == ground truth on random episodes and maps."""
+    k_max = 4
+    key = jax.random.key(1)
+    starts = jax.vmap(grid.reset)(jax.random.split(key, 16))
+
+    def random_policy(params, obs, k):
+        return jax.random.randint(k, obs["position"].shape[:1], 0, 8)
+
+    eps = rollout_from(grid, random_policy, None, jax.random.key(2), starts, 12)
+    cands = hidlib.make_candidates(grid, eps, k_max, jnp.int32(k_max))
+    usable = np.asarray(cands.valid & ~cands.trivial)
+    inter = np.asarray(hidlib.interaction_test(grid, oracle_policy(grid), None, jax.random.key(3), cands, k_max))
+    truth = np.asarray(hidlib.ground_truth_test(grid, cands))
+    assert usable.sum() > 100
+    np.testing.assert_array_equal(inter[usable], truth[usable])
+    q = hidlib.test_quality(jnp.asarray(inter), jnp.asarray(truth), jnp.asarray(usable))
+    assert float(q["test_accuracy"]) == 1.0 and float(q["test_recall"]) == 1.0
+
+
+def test_test_quality_counts():
+    accepted = jnp.array([True, True, False, False, True])
+    truth = jnp.array([True, False, True, False, True])
+    considered = jnp.array([True, True, True, True, False])
+    q = hidlib.test_quality(accepted, truth, considered)
+    assert float(q["test_accuracy"]) == pytest.approx(2 / 4)
+    assert float(q["test_recall"]) == pytest.approx(1 / 2)
+
+
+def test_first_success_step(grid):
+    start = open_room(grid, (1, 1), (1, 4))
+    states = jax.tree.map(lambda x: x[None], start)
+    assert int(first_success_step(grid, oracle_policy(grid), None, jax.random.key(0), states, 5)[0]) == 3
+    assert int(first_success_step(grid, oracle_policy(grid), None, jax.random.key(0), states, 2)[0]) == 3  # never: 2 + 1
+    at_goal = jax.tree.map(lambda x: x[None], open_room(grid, (1, 4), (1, 4)))
+    assert int(first_success_step(grid, stay_policy, None, jax.random.key(0), at_goal, 3)[0]) == 0
+
+
+def test_item_buffer_slots_and_wraparound():
+    buf = replay.item_buffer_init({"x": jnp.zeros(()), "k": jnp.zeros((), jnp.int32)}, num_slots=3, capacity=4)
+    # 6 candidate rows into slots of capacity 4: fine, no slot gets more than 4
+    items = {"x": jnp.arange(6.0), "k": jnp.array([1, 2, 1, 3, 1, 1], jnp.int32)}
+    mask = jnp.array([True, True, True, True, False, True])
+    buf = replay.item_buffer_add(buf, items, items["k"] - 1, mask)
+    np.testing.assert_array_equal(buf.size, [3, 1, 1])
+    np.testing.assert_array_equal(buf.data["x"][0, :3], [0.0, 2.0, 5.0])
+    assert float(buf.data["x"][1, 0]) == 1.0 and float(buf.data["x"][2, 0]) == 3.0
+    # wrap around slot 0
+    buf = replay.item_buffer_add(buf, {"x": jnp.array([10.0, 11.0]), "k": jnp.array([1, 1])}, jnp.array([0, 0]),
+                                 jnp.array([True, True]))
+    np.testing.assert_array_equal(buf.size, [4, 1, 1])
+    np.testing.assert_array_equal(buf.data["x"][0], [11.0, 2.0, 5.0, 10.0])
+    # sampling only from active slots
+    sample, valid = replay.item_buffer_sample(buf, jax.random.key(0), 256, jnp.array([False, True, False]))
+    assert bool(valid.all()) and set(np.asarray(sample["x"]).tolist()) == {1.0}
+    sample, _ = replay.item_buffer_sample(buf, jax.random.key(1), 2000, jnp.array([True, True, True]))
+    counts = {v: int((np.asarray(sample["x"]) == v).sum()) for v in (1.0, 3.0, 11.0)}
+    assert all(c > 150 for c in counts.values())  # uniform over the union: ~2000/6 each
+    # more than capacity at once: the last `capacity` are kept
+    many = replay.item_buffer_init({"x": jnp.zeros(())}, 1, 3)
+    many = replay.item_buffer_add(many, {"x": jnp.arange(5.0)}, jnp.zeros(5, jnp.int32), jnp.ones(5, bool))
+    assert sorted(np.asarray(many.data["x"][0]).tolist()) == [2.0, 3.0, 4.0] and int(many.size[0]) == 3
+    empty = replay.item_buffer_init({"x": jnp.zeros(())}, 2, 4)
+    _, valid = replay.item_buffer_sample(empty, jax.random.key(0), 8, jnp.array([True, True]))
+    assert not bool(valid.any())
+
+
+def test_her_relabels_to_future_achieved_goals():
+    env = envs.make("BitFlip", n_bits=6, episode_length=6)
+    starts = jax.vmap(env.reset)(jax.random.split(jax.random.key(0), 4))
+
+    def random_policy(params, obs, k):
+        return jax.random.randint(k, obs["observation"].shape[:1], 0, 6)
+
+    eps = rollout_from(env, random_policy, None, jax.random.key(1), starts, 6)
+    buf = replay.episode_replay_init(eps, 8)
+    buf = replay.episode_replay_add(buf, eps)
+    batch = replay.episode_replay_sample(buf, env, jax.random.key(2), 512, her_prob=1.0)
+    achieved = np.asarray(eps.achieved)
+    # every relabelled goal is an achieved goal of some episode at a step after the transition's
+    goals = np.asarray(batch.goal)
+    all_achieved = {tuple(r) for r in achieved.reshape(-1, 6)}
+    assert all(tuple(g) in all_achieved for g in goals)
+    np.testing.assert_allclose(batch.reward, env.compute_reward(batch.next_obs["achieved_goal"], batch.goal))
+    np.testing.assert_allclose(batch.obs["desired_goal"], batch.goal)
+    plain = replay.episode_replay_sample(buf, env, jax.random.key(3), 256, her_prob=0.0)
+    episode_goals = {tuple(r) for r in np.asarray(eps.goal)}
+    assert all(tuple(g) in episode_goals for g in np.asarray(plain.goal))
+    # relabelled to the very next state -> reward 0 and terminal
+    assert float(batch.terminal.max()) == 1.0
+
+
+def test_k_schedule_grows_only_when_flat():
+    sched = hidlib.k_schedule_init(1, window=10)
+    for i in range(100):  # steadily falling loss: never converged
+        sched = hidlib.k_schedule_update(sched, jnp.asarray(5.0 - 0.05 * i), k_max=5, threshold=0.03)
+    assert int(sched.k) == 1
+    for _ in range(20):  # flat: grows once a full 2-window has been seen
+        sched = hidlib.k_schedule_update(sched, jnp.asarray(0.5), k_max=5, threshold=0.03)
+    assert int(sched.k) == 2
+    for _ in range(19):
+        sched = hidlib.k_schedule_update(sched, jnp.asarray(0.5), k_max=5, threshold=0.03)
+    assert int(sched.k) == 2  # needs 20 new losses after growing
+    for _ in range(200):
+        sched = hidlib.k_schedule_update(sched, jnp.asarray(0.5), k_max=5, threshold=0.03)
+    assert int(sched.k) == 5  # capped at k_max
+
+
+def test_rnd_novelty_falls_on_seen_inputs():
+    import optax
+    from hid_jax.networks import Embedding
+
+    embed = Embedding(features=8, hidden=(64,))
+    seen = {"observation": jax.random.bernoulli(jax.random.key(0), 0.5, (64, 10)).astype(jnp.float32),
+            "desired_goal": jnp.zeros((64, 2))}
+    unseen = {"observation": jax.random.bernoulli(jax.random.key(1), 0.5, (64, 10)).astype(jnp.float32) + 2.0,
+              "desired_goal": jnp.ones((64, 2)) * 3}
+    target = embed.init(jax.random.key(2), seen)
+    pred = embed.init(jax.random.key(3), seen)
+    tx = optax.adam(1e-2)
+    opt = tx.init(pred)
+
+    @jax.jit
+    def step(pred, opt):
+        loss, g = jax.value_and_grad(lambda p: hidlib.rnd_novelty(embed.apply, target, p, seen).mean())(pred)
+        u, opt = tx.update(g, opt)
+        return optax.apply_updates(pred, u), opt, loss
+
+    for _ in range(300):
+        pred, opt, loss = step(pred, opt)
+    n_seen = hidlib.rnd_novelty(embed.apply, target, pred, seen).mean()
+    n_unseen = hidlib.rnd_novelty(embed.apply, target, pred, unseen).mean()
+    assert float(n_seen) < 0.05 * float(n_unseen)
+    cands = hidlib.Candidates(sim=None, goal=None, action=None, k=jnp.array([1, 2, 2]), valid=None, trivial=None)
+    np.testing.assert_array_equal(hidlib.rnd_test(jnp.array([0.0, 0.1, 0.5]), cands, 0.3), [True, False, True])
