@@ -221,5 +221,6 @@ class GridWorld(GoalEnv):
 
     def evaluation_set(self, n: int = 1000, seed: int = EVAL_SEED) -> State:
         """A fixed batch of ``n`` maps (States with a leading axis) from a seed no training key uses."""
-        keys = jax.random.split(jax.random.key(seed), n)
-        return jax.jit(jax.vmap(self.reset))(keys)
+        if not hasattr(self, "_batched_reset"):
+            self._batched_reset = jax.jit(jax.vmap(self.reset))  # compiled once per env object
+        return self._batched_reset(jax.random.split(jax.random.key(seed), n))

@@ -73,6 +73,7 @@ class DiscreteConfig:
     rnd_lr: float = 1e-3
     # --- networks
     hidden: Tuple[int, ...] = (256,)
+    vin_conv: str = "auto"  # VIN convolution implementation, see hid_jax.networks.conv3x3
 
     def validate(self) -> None:
         def bad(field, why):
@@ -187,7 +188,7 @@ def make_train(env: GoalEnv, config: DiscreteConfig, eval_states: Optional[State
         eval_budget = jnp.full((n_eval,), t_len, jnp.int32)
     eval_steps = int(eval_steps or int(jnp.max(eval_budget)))
 
-    net = make_network(env.name, n_act, c.hidden)
+    net = make_network(env.name, n_act, c.hidden, c.vin_conv)
     embed = Embedding()
     q_tx = optax.adam(c.lr)
     hid_tx = optax.adam(c.hid_lr)

@@ -41,9 +41,26 @@ class MLP(nn.Module):
         return nn.Dense(self.num_outputs)(x)
 
 
-def conv3x3(x: jax.Array, w: jax.Array) -> jax.Array:
-    """'SAME' 3x3 convolution, NHWC input and HWIO kernel."""
-    return jax.lax.conv_general_dilated(x, w, (1, 1), "SAME", dimension_numbers=("NHWC", "HWIO", "NHWC"))
+def conv3x3(x: jax.Array, w: jax.Array, impl: str = "lax") -> jax.Array:
+    """'SAME' 3x3 convolution, NHWC input and HWIO kernel.
+
+    ``impl="lax"`` calls the library convolution; ``impl="shift"`` writes it as nine
+    shifted products, which XLA fuses with the surrounding elementwise work into one
+    kernel (VIN's convolutions have 1-3 input channels, so a library call per
+    convolution is mostly launch overhead on a GPU).  Both compute the same function.
+    """
+    if impl == "lax":
+        return jax.lax.conv_general_dilated(x, w, (1, 1), "SAME", dimension_numbers=("NHWC", "HWIO", "NHWC"))
+    if impl != "shift":
+        raise ValueError(f"conv impl must be 'lax' or 'shift', got {impl!r}")
+    h, wd = x.shape[1], x.shape[2]
+    padded = jnp.pad(x, ((0, 0), (1, 1), (1, 1), (0, 0)))
+    out = 0.0
+    for dr in range(3):
+        for dc in range(3):
+            window = padded[:, dr:dr + h, dc:dc + wd]
+            out = out + jnp.sum(window[..., :, None] * w[dr, dc], axis=-2)
+    return out
 
 
 class VIN(nn.Module):
@@ -60,9 +77,11 @@ class VIN(nn.Module):
     l_h: int = 150
     l_q: int = 10
     iterations: int = 20
+    conv: str = "auto"  # "lax", "shift", or "auto": shift on GPU, lax elsewhere (see conv3x3)
 
     @nn.compact
     def __call__(self, obs: Obs) -> jax.Array:
+        impl = self.conv if self.conv != "auto" else ("shift" if jax.default_backend() == "gpu" else "lax")
         image = obs["observation"].astype(jnp.float32)
         obstacle, goal = image[..., 0], image[..., 1]
         reward_map = jnp.where(goal > 0, 9.98, jnp.where(obstacle > 0, -2.0, -0.02))
@@ -70,21 +89,24 @@ class VIN(nn.Module):
         # VIN's h = conv3x3(x; l_h channels) followed by the linear r = conv1x1(h; 1).
         # Both are linear, so r = conv3x3(x; W_h @ W_r) + b_h @ W_r exactly: the same
         # function of the same parameters (hence the same gradients), at 1/l_h of the cost.
+        # Weights start as N(0, 0.01^2), as in the original VIN: larger kernels make the
+        # 20 value-iteration steps blow the Q-values up by orders of magnitude at init.
+        init = nn.initializers.normal(0.01)
         c_in = x.shape[-1]
-        w_h = self.param("h_kernel", nn.initializers.lecun_normal(), (3, 3, c_in, self.l_h))
+        w_h = self.param("h_kernel", init, (3, 3, c_in, self.l_h))
         b_h = self.param("h_bias", nn.initializers.zeros, (self.l_h,))
-        w_r = self.param("r_kernel", nn.initializers.lecun_normal(), (1, 1, self.l_h, 1))
-        r = conv3x3(x, jnp.einsum("hwcl,lo->hwco", w_h, w_r[0, 0])) + b_h @ w_r[0, 0]
-        w_qr = self.param("q_r_kernel", nn.initializers.lecun_normal(), (3, 3, 1, self.l_q))
-        w_qv = self.param("q_v_kernel", nn.initializers.lecun_normal(), (3, 3, 1, self.l_q))
-        qr = conv3x3(r, w_qr)  # the reward term is the same every iteration
+        w_r = self.param("r_kernel", init, (1, 1, self.l_h, 1))
+        r = conv3x3(x, jnp.einsum("hwcl,lo->hwco", w_h, w_r[0, 0]), impl) + b_h @ w_r[0, 0]
+        w_qr = self.param("q_r_kernel", init, (3, 3, 1, self.l_q))
+        w_qv = self.param("q_v_kernel", init, (3, 3, 1, self.l_q))
+        qr = conv3x3(r, w_qr, impl)  # the reward term is the same every iteration
         q = qr
         for _ in range(self.iterations + 1):
             v = jnp.max(q, axis=-1, keepdims=True)
-            q = qr + conv3x3(v, w_qv)
+            q = qr + conv3x3(v, w_qv, impl)
         pos = obs["position"]
         q_at = q[jnp.arange(q.shape[0]), pos[:, 0], pos[:, 1]]  # (B, l_q) attention on the agent's cell
-        return nn.Dense(self.num_outputs, use_bias=False, name="out")(q_at)
+        return nn.Dense(self.num_outputs, use_bias=False, kernel_init=init, name="out")(q_at)
 
 
 class Embedding(nn.Module):
@@ -103,8 +125,8 @@ class Embedding(nn.Module):
         return nn.Dense(self.features)(x)
 
 
-def make_network(env_name: str, num_actions: int, hidden: Sequence[int] = (256,)) -> nn.Module:
+def make_network(env_name: str, num_actions: int, hidden: Sequence[int] = (256,), vin_conv: str = "auto") -> nn.Module:
     """The paper's network for ``env_name``: VIN for GridWorld, an MLP otherwise."""
     if env_name == "GridWorld":
-        return VIN(num_outputs=num_actions)
+        return VIN(num_outputs=num_actions, conv=vin_conv)
     return MLP(num_outputs=num_actions, hidden=tuple(hidden))

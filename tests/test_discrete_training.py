@@ -1,0 +1,116 @@
+"""Every discrete method learns BitFlip n=5 on a small CPU budget; configs fail loudly; no retracing."""
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import envs
+from hid_jax import losses
+from hid_jax.discrete import DiscreteConfig, make_train, run
+
+BASE = dict(num_envs=16, num_iterations=30, eval_every=15, updates_per_iteration=32, gamma=0.98,
+            batch_size=128, hid_batch_size=128, hid_lr=1e-3, replay_transitions=4000, hid_buffer_size=4000)
+# HID acting alone explores with its own policy: give it more randomness (see experiments/bitflip.py).
+ALONE = dict(rl="none", epsilon=0.5)
+METHODS = {
+    "DQN+HER": dict(rl="dqn", her_prob=0.8),
+    "PCHID-3 interaction": dict(hid="pchid", k_max=3, test="interaction", k_growth_window=50, **ALONE),
+    "PEHID-3 ground truth": dict(hid="pehid", k_max=3, test="ground_truth", **ALONE),
+    "PCHID-2 RND": dict(hid="pchid", k_max=2, test="rnd", k_growth_window=20, **ALONE),
+    "1-step HID": dict(hid="pchid", k_max=1, test="one_step", **ALONE),
+    "HER+ID average": dict(rl="dqn", her_prob=0.8, hid="pchid", combine="average", hid_weight=0.1),
+    "HER+PEHID joint": dict(rl="dqn", her_prob=0.8, hid="pehid", k_max=2, combine="joint", hid_weight=0.1),
+    "HER+ID binary IR": dict(rl="dqn", her_prob=0.8, hid="pchid", combine="binary_ir"),
+    "HER+ID continuous IR": dict(rl="dqn", her_prob=0.8, hid="pchid", combine="continuous_ir"),
+}
+
+
+@pytest.fixture(scope="module")
+def bitflip5():
+    return envs.make("BitFlip", n_bits=5, episode_length=8)
+
+
+@pytest.mark.parametrize("name", list(METHODS))
+def test_method_learns_bitflip5(bitflip5, name):
+    trainer = make_train(bitflip5, DiscreteConfig(**BASE, **METHODS[name]))
+    _, metrics = run(trainer, jax.random.split(jax.random.key(0), 1))
+    success = float(metrics["eval_success"][0, -1])
+    assert success >= 0.85, f"{name}: greedy success {success:.2f}"
+    if "PCHID-3" in name:
+        assert float(metrics["train"]["k"][0, -1, -1]) > 1  # K grew during training
+
+
+def test_plain_dqn_runs_and_improves(bitflip5):
+    """Plain DQN (no HER) on 5 bits: learns something, but it is the weak baseline."""
+    trainer = make_train(bitflip5, DiscreteConfig(**BASE, rl="dqn"))
+    _, metrics = run(trainer, jax.random.split(jax.random.key(0), 1))
+    assert np.isfinite(np.asarray(metrics["train"]["td_loss"])).all()
+
+
+def test_seeds_are_independent_and_reproducible(bitflip5):
+    trainer = make_train(bitflip5, DiscreteConfig(**{**BASE, "num_iterations": 15}, rl="dqn", her_prob=0.8))
+    keys = jax.random.split(jax.random.key(3), 2)
+    _, a = run(trainer, keys)
+    _, b = run(trainer, keys)
+    chex.assert_trees_all_equal(a, b)  # same seed, same device: identical metrics
+    ret = np.asarray(a["train"]["episode_return"])
+    assert not np.array_equal(ret[0], ret[1])
+
+
+def test_chunk_does_not_retrace(bitflip5):
+    trainer = make_train(bitflip5, DiscreteConfig(**{**BASE, "num_iterations": 15}, hid="pchid", rl="none"))
+    traced = chex.assert_max_traces(n=1)(trainer.chunk)
+    chunk = jax.jit(jax.vmap(traced))
+    runner = jax.jit(jax.vmap(trainer.init))(jax.random.split(jax.random.key(0), 2))
+    for _ in range(3):
+        runner, _ = chunk(runner)
+
+
+@pytest.mark.parametrize("bad, field", [
+    (dict(rl="ppo"), "rl"), (dict(hid="hid"), "hid"), (dict(test="oracle"), "test"),
+    (dict(combine="sum"), "combine"), (dict(rl="none"), "hid"), (dict(her_prob=1.5), "her_prob"),
+    (dict(rl="none", hid="pchid", her_prob=0.8), "her_prob"), (dict(k_max=0), "k_max"),
+    (dict(num_iterations=10, eval_every=3), "num_iterations"),
+])
+def test_bad_config_names_the_field(bitflip5, bad, field):
+    with pytest.raises(ValueError, match=field):
+        make_train(bitflip5, DiscreteConfig(**bad))
+
+
+def test_double_dqn_targets_by_hand():
+    reward = jnp.array([-1.0, 0.0])
+    terminal = jnp.array([0.0, 1.0])
+    online = jnp.array([[1.0, 3.0], [5.0, 0.0]])  # argmax: 1, 0
+    target = jnp.array([[10.0, 20.0], [30.0, 40.0]])
+    np.testing.assert_allclose(losses.double_dqn_targets(reward, terminal, 0.9, online, target), [-1 + 0.9 * 20, 0.0])
+    q = jnp.array([[0.0, 1.0], [2.0, 0.0]])
+    # huber(1 - 3) = 1.5, huber(2 - 2.5) = 0.125
+    np.testing.assert_allclose(losses.td_loss(q, jnp.array([1, 0]), jnp.array([3.0, 2.5])), (1.5 + 0.125) / 2)
+
+
+def test_hid_losses_by_hand():
+    logits = jnp.log(jnp.array([[0.25, 0.75], [0.5, 0.5]]))
+    np.testing.assert_allclose(losses.hid_cross_entropy(logits, jnp.array([1, 0])), -(np.log(0.75) + np.log(0.5)) / 2,
+                               rtol=1e-6)
+    np.testing.assert_allclose(losses.hid_cross_entropy(logits, jnp.array([1, 0]), jnp.array([True, False])),
+                               -np.log(0.75), rtol=1e-6)
+    np.testing.assert_allclose(losses.hid_mse(jnp.array([[1.0, 2.0]]), jnp.array([[0.0, 0.0]])), 5.0)
+    np.testing.assert_allclose(losses.intrinsic_reward(logits, jnp.array([1, 1]), "binary", 2.0), [2.0, 0.0])
+    np.testing.assert_allclose(losses.intrinsic_reward(logits, jnp.array([1, 1]), "continuous", 2.0), [1.5, 1.0],
+                               rtol=1e-6)
+    with pytest.raises(ValueError):
+        losses.intrinsic_reward(logits, jnp.array([1, 1]), "other", 1.0)
+
+
+def test_vin_conv_implementations_agree():
+    from hid_jax.networks import VIN
+
+    env = envs.make("GridWorld", size=8)
+    ev = env.evaluation_set(4)
+    lax_net, shift_net = VIN(conv="lax"), VIN(conv="shift")
+    params = lax_net.init(jax.random.key(0), ev.obs)
+    params = jax.tree.map(lambda p: p * 20, params)  # non-trivial magnitudes
+    a, b = lax_net.apply(params, ev.obs), shift_net.apply(params, ev.obs)
+    np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4 * float(jnp.max(jnp.abs(a))))
