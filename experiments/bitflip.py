@@ -62,6 +62,7 @@ class BitFlipExperiment:
     hidden: int = field(256, "hidden units of the one-layer Q and HID networks")
     gamma: float = field(0.99, "discount")
     epsilon: float = field(0.1, "epsilon-greedy exploration")
+    parallel_methods: int = field(1, "methods trained at once (host threads); >1 helps on a GPU")
     preset: str = field("paper", "set by --preset")
 
     @property
@@ -111,7 +112,7 @@ def main(argv=None) -> dict:
     env = envs.make("BitFlip", n_bits=exp.n_bits, episode_length=exp.steps_per_episode)
     start = time.time()
     configs = {name: method_config(name, exp) for name in names}
-    results = common.run_methods(env, configs, exp.seeds, exp.seed)
+    results = common.run_methods(env, configs, exp.seeds, exp.seed, parallel=exp.parallel_methods, run_dir=run_dir)
     summary = common.write_outputs(run_dir, "bitflip", exp, results, time.time() - start, FIGURES)
     refs = FIGURES["Fig 1a: HER + inverse dynamics"]["reference"]
     print(f"{'method':16s} {'return(last100)':>18s} {'paper':>7s} {'eval success':>16s} {'wall s':>7s}")

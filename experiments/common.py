@@ -41,20 +41,29 @@ def select_methods(requested: str, methods: Mapping[str, Any], figures: Mapping[
 
 
 def run_methods(env, method_configs: Mapping[str, DiscreteConfig], seeds: int, seed: int,
-                eval_states=None, eval_budget=None, eval_steps=None) -> Dict[str, Dict[str, Any]]:
+                eval_states=None, eval_budget=None, eval_steps=None, parallel: int = 1,
+                run_dir: Optional[Path] = None) -> Dict[str, Dict[str, Any]]:
     """Train every method (all seeds in parallel under ``vmap``) with a live progress display.
 
-    Returns, per method, summary statistics plus raw curves (per seed) for plotting.
+    ``parallel > 1`` trains that many methods at once from host threads: one small
+    method leaves a GPU mostly idle between kernel launches, and JAX releases the
+    GIL while compiling and running, so several methods share the device well.
+    Results do not depend on it.  Returns, per method, summary statistics plus raw
+    curves (per seed) for plotting; with ``run_dir`` each method's result is also
+    written to ``run_dir/methods/NAME.json`` as soon as it finishes.
     """
-    results: Dict[str, Dict[str, Any]] = {}
+    from concurrent.futures import ThreadPoolExecutor
+
     total_chunks = sum(c.num_iterations // c.eval_every for c in method_configs.values())
     keys = jax.random.split(jax.random.key(seed), seeds)
     with runs.Progress(total_chunks, "starting") as progress:
-        for name, config in method_configs.items():
+
+        def train_one(item):
+            name, config = item
             trainer = make_train(env, config, eval_states, eval_budget, eval_steps)
             start = time.time()
 
-            def on_chunk(i, metrics, name=name, config=config):
+            def on_chunk(i, metrics):
                 success = float(jnp.mean(metrics["eval_success"]))
                 ret = float(jnp.mean(metrics["train"]["episode_return"]))
                 k = float(jnp.mean(metrics["train"]["k"][:, -1]))
@@ -64,9 +73,19 @@ def run_methods(env, method_configs: Mapping[str, DiscreteConfig], seeds: int, s
 
             _, metrics = run(trainer, keys, on_chunk)
             jax.block_until_ready(metrics)
-            wall = time.time() - start
-            results[name] = summarise(env, config, metrics, wall, seeds)
-    return results
+            result = summarise(env, config, metrics, time.time() - start, seeds)
+            if run_dir is not None:
+                (run_dir / "methods").mkdir(exist_ok=True)
+                runs.write_json(run_dir / "methods" / (name.replace(" ", "_").replace("/", "_") + ".json"), result)
+            return name, result
+
+        items = list(method_configs.items())
+        if parallel <= 1:
+            done = [train_one(item) for item in items]
+        else:
+            with ThreadPoolExecutor(max_workers=parallel) as pool:
+                done = list(pool.map(train_one, items))
+    return dict(done)
 
 
 def summarise(env, config: DiscreteConfig, metrics: Dict[str, Any], wall_clock_s: float, seeds: int) -> Dict[str, Any]:
@@ -104,12 +123,11 @@ def summarise(env, config: DiscreteConfig, metrics: Dict[str, Any], wall_clock_s
     for name in ("test_accuracy", "test_recall", "test_considered"):
         if name in flat:
             out["curves"][name + "_per_seed"] = flat[name].tolist()
-    if "test_accuracy" in flat:
-        considered = flat["test_considered"]
-        weight = np.maximum(considered.sum(), 1.0)
-        out["test_accuracy"] = float((flat["test_accuracy"] * considered).sum() / weight)
-        positives_weight = np.maximum(considered.sum(), 1.0)
-        out["test_recall"] = float((flat["test_recall"] * considered).sum() / positives_weight)
+    if "test_considered" in flat and flat["test_considered"].sum() > 0:
+        # Pooled over all iterations and seeds, from the raw counts.
+        out["test_accuracy"] = float(flat["test_correct"].sum() / flat["test_considered"].sum())
+        out["test_recall"] = float(flat["test_hits"].sum() / max(flat["test_positives"].sum(), 1.0))
+        out["test_candidates"] = float(flat["test_considered"].sum() / seeds)
     if "accepted_per_k" in flat:
         out["accepted_per_k"] = flat["accepted_per_k"].sum(axis=1).mean(axis=0).tolist()
     return out

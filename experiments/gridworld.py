@@ -92,6 +92,7 @@ class GridWorldExperiment:
     eval_maps: int = field(1000, "fixed unseen evaluation maps")
     updates_per_episode: int = field(50, "gradient steps per collected episode (RL and HID each)")
     hid_epsilon: float = field(0.1, "epsilon of the behaviour policy when PCHID acts alone")
+    parallel_methods: int = field(1, "methods trained at once (host threads); >1 helps on a GPU")
     preset: str = field("paper", "set by --preset")
 
     def validate(self) -> None:
@@ -136,8 +137,11 @@ def main(argv=None) -> dict:
     budget = 2 * jax.vmap(env.optimal_steps)(eval_states)
     start = time.time()
     configs = {name: method_config(name, exp) for name in names}
-    results = common.run_methods(env, configs, exp.seeds, exp.seed, eval_states, budget, int(jnp.max(budget)))
-    summary = common.write_outputs(run_dir, "gridworld", exp, results, time.time() - start, FIGURES)
+    results = common.run_methods(env, configs, exp.seeds, exp.seed, eval_states, budget, int(jnp.max(budget)),
+                                 parallel=exp.parallel_methods, run_dir=run_dir)
+    # The paper's values are for 16x16 maps; don't draw them beside other sizes.
+    figures = FIGURES if exp.size == 16 else {t: {k: v for k, v in f.items() if k != "reference"} for t, f in FIGURES.items()}
+    summary = common.write_outputs(run_dir, "gridworld", exp, results, time.time() - start, figures)
     print_table(summary)
     print(f"results in {run_dir}")
     return summary

@@ -44,6 +44,7 @@ class DiscreteConfig:
     # --- method
     rl: str = "dqn"
     her_prob: float = 0.0
+    her_strategy: str = "future"  # or "final"
     hid: str = "none"
     test: str = "interaction"
     k_max: int = 1
@@ -89,6 +90,8 @@ class DiscreteConfig:
             bad("combine", f"must be one of {COMBINE_CHOICES}")
         if self.rl == "none" and self.hid == "none":
             bad("hid", "must be set when rl is 'none' (nothing would learn)")
+        if self.her_strategy not in replay.HER_STRATEGIES:
+            bad("her_strategy", f"must be one of {replay.HER_STRATEGIES}")
         if not 0.0 <= self.her_prob <= 1.0:
             bad("her_prob", "must be in [0, 1]")
         if self.rl == "none" and self.her_prob > 0:
@@ -310,7 +313,7 @@ def make_train(env: GoalEnv, config: DiscreteConfig, eval_states: Optional[State
             hid_obs = jax.vmap(env.observe)(items["sim"], items["goal"])
             hid_action = items["action"]
         if c.uses_rl:
-            batch = replay.episode_replay_sample(runner.replay, env, k_rl, c.batch_size, c.her_prob)
+            batch = replay.episode_replay_sample(runner.replay, env, k_rl, c.batch_size, c.her_prob, c.her_strategy)
             if c.shared_network:
                 args = (hid_obs, hid_action, valid)
             else:

@@ -103,15 +103,20 @@ def rnd_test(novelty: jax.Array, cands: Candidates, threshold: float) -> jax.Arr
 
 
 def test_quality(accepted: jax.Array, truth: jax.Array, considered: jax.Array) -> Dict[str, jax.Array]:
-    """Accuracy and recall of a TEST against ground truth over the ``considered`` rows."""
-    n = jnp.maximum(jnp.sum(considered), 1)
+    """Accuracy and recall of a TEST against ground truth over the ``considered`` rows,
+    plus the raw counts (so that several batches can be pooled exactly)."""
+    n = jnp.sum(considered)
     correct = jnp.sum((accepted == truth) & considered)
     positives = jnp.sum(truth & considered)
     hits = jnp.sum(accepted & truth & considered)
+    f = lambda x: x.astype(jnp.float32)
     return {
-        "test_accuracy": correct / n,
-        "test_recall": hits / jnp.maximum(positives, 1),
-        "test_considered": jnp.sum(considered).astype(jnp.float32),
+        "test_accuracy": f(correct) / jnp.maximum(f(n), 1.0),
+        "test_recall": f(hits) / jnp.maximum(f(positives), 1.0),
+        "test_considered": f(n),
+        "test_correct": f(correct),
+        "test_positives": f(positives),
+        "test_hits": f(hits),
     }
 
 

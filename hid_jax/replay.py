@@ -58,14 +58,26 @@ class Transitions:
     goal: jax.Array
 
 
-def episode_replay_sample(buf: EpisodeReplay, env: GoalEnv, key: jax.Array, batch: int, her_prob: float) -> Transitions:
-    """Sample ``batch`` transitions; with prob ``her_prob`` relabel to a future achieved goal."""
+HER_STRATEGIES = ("future", "final")
+
+
+def episode_replay_sample(buf: EpisodeReplay, env: GoalEnv, key: jax.Array, batch: int, her_prob: float,
+                          strategy: str = "future") -> Transitions:
+    """Sample ``batch`` transitions; with prob ``her_prob`` relabel the goal (HER).
+
+    ``strategy="future"``: to the achieved goal of a uniformly drawn later state of
+    the same episode; ``"final"``: to the episode's last achieved goal.
+    """
+    if strategy not in HER_STRATEGIES:
+        raise ValueError(f"HER strategy must be one of {HER_STRATEGIES}, got {strategy!r}")
     k_ep, k_t, k_f, k_her = jax.random.split(key, 4)
     ep = jax.random.randint(k_ep, (batch,), 0, jnp.maximum(buf.size, 1))
     length = jnp.maximum(buf.data.length[ep], 1)
     t = jnp.floor(jax.random.uniform(k_t, (batch,)) * length).astype(jnp.int32)
     # future index in [t + 1, length]
     future = t + 1 + jnp.floor(jax.random.uniform(k_f, (batch,)) * (length - t)).astype(jnp.int32)
+    if strategy == "final":
+        future = length
     relabel = jax.random.uniform(k_her, (batch,)) < her_prob
     achieved = buf.data.achieved
     goal = jnp.where(relabel[:, None], achieved[ep, future], buf.data.goal[ep])

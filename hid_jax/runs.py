@@ -120,9 +120,11 @@ class Progress:
         self._progress = RichProgress(
             TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
             TimeElapsedColumn(), TextColumn("eta"), TimeRemainingColumn(), TextColumn("{task.fields[status]}"),
-            transient=False,
+            disable=not sys.stdout.isatty(),
         )
         self._task = self._progress.add_task(description, total=total, status="")
+        self._plain = not sys.stdout.isatty()  # logs and CI: one plain line per update instead of a live bar
+        self._done, self._total, self._start = 0, total, time.time()
 
     def __enter__(self):
         self._progress.__enter__()
@@ -136,6 +138,11 @@ class Progress:
         if description is not None:
             kw["description"] = description
         self._progress.update(self._task, advance=1, **kw)
+        self._done += 1
+        if self._plain:
+            elapsed = time.time() - self._start
+            eta = elapsed / self._done * (self._total - self._done)
+            print(f"[{self._done}/{self._total} {elapsed:6.0f}s eta {eta:5.0f}s] {description or ''}: {status}", flush=True)
 
     def reset(self, total: int, description: str) -> None:
         self._progress.reset(self._task, total=total, description=description, status="")

@@ -198,6 +198,12 @@ def test_her_relabels_to_future_achieved_goals():
     assert all(tuple(g) in episode_goals for g in np.asarray(plain.goal))
     # relabelled to the very next state -> reward 0 and terminal
     assert float(batch.terminal.max()) == 1.0
+    # "final": always the episode's last achieved goal
+    final = replay.episode_replay_sample(buf, env, jax.random.key(4), 256, her_prob=1.0, strategy="final")
+    last = {tuple(achieved[e, int(eps.length[e])]) for e in range(4)}
+    assert all(tuple(g) in last for g in np.asarray(final.goal))
+    with pytest.raises(ValueError, match="strategy"):
+        replay.episode_replay_sample(buf, env, jax.random.key(4), 8, 1.0, strategy="episode")
 
 
 def test_k_schedule_grows_only_when_flat():
