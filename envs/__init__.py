@@ -20,6 +20,10 @@ from envs.core import Box, Discrete, EnvConfig, EnvSpec, GoalEnv, State, auto_re
 _REGISTRY: Dict[str, Tuple[str, str]] = {
     "BitFlip": ("envs.bitflip", "BitFlip"),
     "GridWorld": ("envs.gridworld", "GridWorld"),
+    "FetchReach": ("envs.fetch", "FetchReach"),
+    "FetchPush": ("envs.fetch", "FetchPush"),
+    "FetchSlide": ("envs.fetch", "FetchSlide"),
+    "FetchPickAndPlace": ("envs.fetch", "FetchPickAndPlace"),
 }
 
 

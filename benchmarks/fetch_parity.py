@@ -1,0 +1,168 @@
+"""Parity of the MJX Fetch envs with gymnasium-robotics 1.4.2, at full scale (run on the GPU).
+
+Replays the committed reference recordings (``tests/fixtures/fetch``, written by
+``scripts/record_fetch_reference.py``) from the same starts (``reset_to``):
+
+* random-action episodes: max gripper-position error over 50 steps; object error
+  before the first finger-object contact and at the end (drift after contact);
+* scripted-controller episodes (``envs/fetch/scripted.py``): success rates on both,
+  and the fraction of episodes with the same outcome;
+* Slide: travel of the puck after the fixed strike (ratio to the reference).
+
+All episodes of a task run as one vmapped batch (one compile per task).  The C-engine
+twin (``envs.fetch.host``, same edited model) is run too, to separate the effect of
+the model edits from the effect of the MJX engine.
+
+    python -m benchmarks.fetch_parity --out results.json [--tasks FetchPush ...]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import envs
+from envs.fetch import scripted
+from envs.fetch.host import HostFetch
+
+FIXTURES = Path(__file__).resolve().parents[1] / "tests" / "fixtures" / "fetch"
+STEPS = 50
+
+
+def episodes(task, f, n_scripted=None):
+    """Starts, goals and controller id (0 random, 1 scripted, 2 strike) of every episode."""
+    xy = [f["rand_object_xy"], f["scr_object_xy"][:n_scripted]]
+    goal = [f["rand_goal"], f["scr_goal"][:n_scripted]]
+    kind = [np.zeros(len(f["rand_goal"])), np.ones(len(f["scr_goal"][:n_scripted]))]
+    if "strike_offsets" in f:
+        g0 = f["init_gripper_xpos"]
+        for off in f["strike_offsets"]:
+            xy.append((g0[:2] + [off, 0.0])[None])
+            goal.append((g0 + [0.6, 0.0, 0.0])[None])
+            kind.append(np.full(1, 2))
+    return np.concatenate(xy), np.concatenate(goal), np.concatenate(kind).astype(np.int32)
+
+
+def run_mjx(env, task, xy, goal, kind, rand_actions):
+    ctrl = scripted.CONTROLLERS[task]
+    n_rand = len(rand_actions)
+    acts = np.zeros((len(kind), STEPS, 4), np.float32)
+    acts[:n_rand] = rand_actions
+
+    def episode(xy, goal, kind, acts):
+        s0 = env.reset_to(xy, goal)
+
+        def body(s, t):
+            o = s.obs["observation"]
+            a_scr = ctrl(jnp, o, goal, t)
+            a_str = scripted.strike(jnp, o, goal, t)
+            a = jnp.where(kind == 0, acts[t], jnp.where(kind == 1, a_scr, a_str))
+            s = env.step(s, a.astype(jnp.float32))
+            return s, s.obs["observation"]
+
+        s, obs = jax.lax.scan(body, s0, jnp.arange(STEPS))
+        obs = jnp.concatenate([s0.obs["observation"][None], obs])
+        return obs, s.info["is_success"], s.info["physics_error"]
+
+    fn = jax.jit(jax.vmap(episode))
+    args = [jnp.asarray(a) for a in (xy.astype(np.float32), goal.astype(np.float32), kind, acts)]
+    t0 = time.time()
+    lowered = fn.lower(*args).compile()
+    compile_s = time.time() - t0
+    t0 = time.time()
+    obs, succ, err = jax.block_until_ready(lowered(*args))
+    return np.asarray(obs), np.asarray(succ), np.asarray(err), compile_s, time.time() - t0
+
+
+def run_host(task, xy, goal, kind, rand_actions, config):
+    h = HostFetch(task, config.physics)
+    ctrl = scripted.CONTROLLERS[task]
+    out, succ = [], []
+    for i in range(len(kind)):
+        o = h.reset_to(xy[i], goal[i])
+        obs = [o]
+        for t in range(STEPS):
+            if kind[i] == 0:
+                a = rand_actions[i][t]
+            elif kind[i] == 1:
+                a = ctrl(np, o, h.goal, t)
+            else:
+                a = scripted.strike(np, o, h.goal, t)
+            o = h.step(a)
+            obs.append(o)
+        out.append(np.array(obs))
+        succ.append(float(np.linalg.norm(h.achieved_goal(o) - h.goal) < 0.05))
+    return np.array(out), np.array(succ)
+
+
+def compare(task, f, obs, succ, kind):
+    has_object = obs.shape[-1] == 25
+    ref = f["rand_obs"]
+    n = len(ref)
+    grip_err = np.abs(obs[:n, :, :3] - ref[:, :, :3]).max(axis=(1, 2))
+    res = {"rand_grip_max_err_mm": np.round(grip_err * 1e3, 3).tolist(),
+           "rand_grip_max_err_mm_worst": float(grip_err.max() * 1e3)}
+    if has_object:
+        pre, post, first = [], [], []
+        for e in range(n):
+            touch = f["rand_touch"][e]
+            k = int(np.argmax(touch)) if touch.any() else STEPS + 1
+            first.append(k)
+            d = np.linalg.norm(obs[e, :, 3:6] - ref[e, :, 3:6], axis=-1)
+            pre.append(float(d[:k].max() * 1e3) if k > 0 else 0.0)
+            post.append(float(d[-1] * 1e3))
+        res.update(rand_first_touch_step=first, rand_object_err_before_touch_mm=np.round(pre, 3).tolist(),
+                   rand_object_err_final_mm=np.round(post, 2).tolist())
+    scr = kind == 1
+    ref_succ = f["scr_success"][: scr.sum()]
+    res.update(scripted_episodes=int(scr.sum()), scripted_success=float(succ[scr].mean()),
+               scripted_success_ref=float(ref_succ.mean()),
+               scripted_same_outcome=float((succ[scr] == ref_succ).mean()))
+    if (kind == 2).any():
+        start = obs[kind == 2, 0, 3:5]
+        end = obs[kind == 2, -1, 3:5]
+        travel = np.linalg.norm(end - start, axis=-1)
+        res.update(strike_travel=np.round(travel, 4).tolist(),
+                   strike_travel_ref=np.round(f["strike_travel"], 4).tolist(),
+                   strike_ratio=np.round(travel / np.maximum(f["strike_travel"], 1e-9), 3).tolist())
+    return res
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--tasks", nargs="*", default=["FetchReach", "FetchPush", "FetchSlide", "FetchPickAndPlace"])
+    p.add_argument("--scripted", type=int, default=None, help="scripted episodes (default: all recorded)")
+    p.add_argument("--host", action="store_true", help="also run the C-engine twin")
+    p.add_argument("--config", default="{}", help="env config overrides as a Python dict literal")
+    p.add_argument("--out", default="fetch_parity.json")
+    args = p.parse_args()
+    overrides = eval(args.config)  # noqa: S307 - a CLI literal
+    results = {"device": str(jax.devices()[0].device_kind), "backend": jax.default_backend(),
+               "jax": jax.__version__, "date": time.strftime("%Y-%m-%d"), "config": overrides,
+               "reference": json.loads((FIXTURES / "reference.json").read_text()).get("mujoco"),
+               "tasks": {}}
+    for task in args.tasks:
+        f = np.load(FIXTURES / f"{task}.npz")
+        env = envs.make(task, **overrides)
+        xy, goal, kind = episodes(task, f, args.scripted)
+        obs, succ, err, cs, rs = run_mjx(env, task, xy, goal, kind, f["rand_actions"])
+        r = {"mjx": compare(task, f, obs, succ, kind), "compile_s": round(cs, 1), "run_s": round(rs, 2),
+             "batch": int(len(kind)), "physics_errors": int(err.sum())}
+        if args.host:
+            hobs, hsucc = run_host(task, xy, goal, kind, f["rand_actions"], env.config)
+            r["host_c_engine"] = compare(task, f, hobs, hsucc, kind)
+            r["mjx_vs_host_rand_grip_max_err_mm"] = float(
+                np.abs(obs[: len(f["rand_obs"]), :, :3] - hobs[: len(f["rand_obs"]), :, :3]).max() * 1e3)
+        results["tasks"][task] = r
+        print(task, json.dumps(r), flush=True)
+        Path(args.out).write_text(json.dumps(results, indent=1))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,165 @@
+"""Env steps per second of the MJX Fetch tasks (random actions, auto-reset), and the
+Interaction TEST cost (restore a batch of stored states, roll k-1 steps).
+
+Each measurement jits ``T`` vmapped ``auto_reset_step`` calls inside one ``lax.scan``,
+compiles it, runs it once to warm up, then times ``--reps`` calls.  Variants change
+the physics levers (solver iterations, substeps) to show what limits the speed;
+``physics_only`` times the substep loop without observations or resets.
+
+    python -m benchmarks.fetch_throughput --out out.json \
+        --runs "FetchPush:4096" "FetchPush:16384:iterations=4" --itest "FetchPush:16384:5"
+
+A run spec is ``Task:batch[:key=value,...]``; an itest spec is ``Task:candidates:k``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+
+import envs
+from envs.core import auto_reset_step
+from envs.fetch.host import HostFetch
+
+
+def parse_kv(s):
+    out = {}
+    for kv in filter(None, s.split(",")):
+        k, v = kv.split("=")
+        out[k] = eval(v)  # noqa: S307 - CLI literal
+    return out
+
+
+def throughput(task, batch, overrides, T=50, reps=3, physics_only=False):
+    env = envs.make(task, **overrides)
+
+    def run(state, key):
+        def body(c, _):
+            s, k = c
+            k, ka, kr = jax.random.split(k, 3)
+            a = jax.random.uniform(ka, (batch, 4), jnp.float32, -1, 1)
+            if physics_only:
+                sim = jax.vmap(env._transition)(s.sim, a)
+                return (s.replace(sim=sim), k), ()
+            _, s = jax.vmap(lambda st, ac, kk: auto_reset_step(env, st, ac, kk))(
+                s, a, jax.random.split(kr, batch))
+            return (s, k), ()
+
+        (state, key), _ = jax.lax.scan(body, (state, key), None, length=T)
+        return state, key
+
+    state = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), batch))
+    key = jax.random.PRNGKey(1)
+    t0 = time.time()
+    fn = jax.jit(run).lower(state, key).compile()
+    compile_s = time.time() - t0
+    state, key = jax.block_until_ready(fn(state, key))
+    t0 = time.time()
+    for _ in range(reps):
+        state, key = fn(state, key)
+    jax.block_until_ready(state)
+    dt = (time.time() - t0) / reps
+    return {"task": task, "batch": batch, "config": overrides, "physics_only": physics_only,
+            "steps_per_call": T, "compile_s": round(compile_s, 1), "s_per_call": round(dt, 4),
+            "env_steps_per_s": round(batch * T / dt), "physics_errors_in_last_state":
+                int(np.asarray(state.info["physics_error"]).sum())}
+
+
+def interaction_test_cost(task, candidates, k, overrides, store=4096, reps=3):
+    """Restore ``candidates`` states gathered from a store of ``store`` states, roll k-1 steps.
+
+    The rollout policy is a fixed random linear map of (obs, goal) (stands in for the
+    greedy policy); success before k-1 steps is tracked like the TEST does.
+    """
+    env = envs.make(task, **overrides)
+    stored = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), store))
+    obs_dim = env.spec.observation_shape[0]
+    w = jax.random.normal(jax.random.PRNGKey(2), (obs_dim + 3, 4)) * 0.1
+
+    def test(stored, idx, goals):
+        s = jax.tree.map(lambda x: x[idx], stored)
+        s = jax.vmap(env.with_goal)(s, goals)
+
+        def body(c, _):
+            s, reached = c
+            x = jnp.concatenate([s.obs["observation"], s.obs["desired_goal"]], -1)
+            s = jax.vmap(env.step)(s, jnp.tanh(x @ w))
+            return (s, jnp.maximum(reached, s.info["is_success"])), ()
+
+        (s, reached), _ = jax.lax.scan(body, (s, jnp.zeros(candidates)), None, length=k - 1)
+        return reached
+
+    idx = jax.random.randint(jax.random.PRNGKey(3), (candidates,), 0, store)
+    goals = stored.obs["achieved_goal"][idx[::-1]]
+    t0 = time.time()
+    fn = jax.jit(test).lower(stored, idx, goals).compile()
+    compile_s = time.time() - t0
+    jax.block_until_ready(fn(stored, idx, goals))
+    t0 = time.time()
+    for _ in range(reps):
+        r = fn(stored, idx, goals)
+    jax.block_until_ready(r)
+    dt = (time.time() - t0) / reps
+    sim_bytes = sum(x.nbytes for x in jax.tree.leaves(stored.sim)) / store
+    return {"task": task, "candidates": candidates, "k": k, "config": overrides, "compile_s": round(compile_s, 1),
+            "s_per_batch": round(dt, 4), "us_per_candidate": round(dt / candidates * 1e6, 2),
+            "candidates_per_s": round(candidates / dt), "stored_sim_bytes_per_state": sim_bytes}
+
+
+def host_speed(task, steps=500):
+    """MuJoCo C engine (one core, this machine's CPU) on the edited model: the env-step cost."""
+    h = HostFetch(task)
+    rng = np.random.default_rng(0)
+    h.reset_to(h.fetch.initial_gripper_xpos[:2] + [0.1, 0.1], h.fetch.initial_gripper_xpos)
+    t0 = time.time()
+    for i in range(steps):
+        h.step(rng.uniform(-1, 1, 4))
+        if (i + 1) % 50 == 0:
+            h.reset_to(h.fetch.initial_gripper_xpos[:2] + [0.1, 0.1], h.fetch.initial_gripper_xpos)
+    return {"task": task, "host_c_engine_steps_per_s_one_core": round(steps / (time.time() - t0))}
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--runs", nargs="*", default=["FetchPush:4096"])
+    p.add_argument("--physics-only", nargs="*", default=[])
+    p.add_argument("--itest", nargs="*", default=[])
+    p.add_argument("--host", nargs="*", default=[])
+    p.add_argument("--T", type=int, default=50)
+    p.add_argument("--out", default="fetch_throughput.json")
+    args = p.parse_args()
+    res = {"device": str(jax.devices()[0].device_kind), "backend": jax.default_backend(), "jax": jax.__version__,
+           "mujoco": mujoco.__version__, "date": time.strftime("%Y-%m-%d"), "runs": [], "itest": [], "host": []}
+
+    def save():
+        Path(args.out).write_text(json.dumps(res, indent=1))
+
+    for spec in args.host:
+        res["host"].append(host_speed(spec))
+        print(res["host"][-1], flush=True)
+        save()
+    for spec, phys in [(s, False) for s in args.runs] + [(s, True) for s in args.physics_only]:
+        parts = spec.split(":")
+        r = throughput(parts[0], int(parts[1]), parse_kv(parts[2] if len(parts) > 2 else ""), T=args.T,
+                       physics_only=phys)
+        res["runs"].append(r)
+        print(r, flush=True)
+        save()
+    for spec in args.itest:
+        parts = spec.split(":")
+        r = interaction_test_cost(parts[0], int(parts[1]), int(parts[2]),
+                                  parse_kv(parts[3] if len(parts) > 3 else ""))
+        res["itest"].append(r)
+        print(r, flush=True)
+        save()
+
+
+if __name__ == "__main__":
+    main()

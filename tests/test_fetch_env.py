@@ -1,0 +1,231 @@
+"""MJX Fetch envs on CPU, tiny scale: parity with gymnasium-robotics, the protocol, bad input.
+
+XLA on CPU compiles a *vmapped* MJX step very slowly (minutes), so these tests jit the
+unbatched ``step`` once per task (about 50 s each on 2 cores) and loop in Python;
+batched runs and full-scale parity are in benchmarks/fetch_parity.py (GPU).
+FetchSlide's MJX path (the prism mesh collider) is only exercised there; its edited
+model is tested on the C engine in test_fetch_model.py.
+"""
+
+from pathlib import Path
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import envs
+from envs.core import Box
+from envs.fetch import scripted
+from envs.fetch.host import HostFetch
+
+FIX = Path(__file__).parent / "fixtures" / "fetch"
+_CACHE = {}
+
+
+def setup(task):
+    """(env, jitted step, host twin), built once per task."""
+    if task not in _CACHE:
+        env = envs.make(task)
+
+        @jax.jit
+        @chex.assert_max_traces(n=1)
+        def step(state, action):
+            return env.step(state, action)
+
+        _CACHE[task] = (env, step, HostFetch(task, env.config.physics))
+    return _CACHE[task]
+
+
+def fixture(task):
+    return np.load(FIX / f"{task}.npz")
+
+
+def start(env, f, kind, e):
+    return env.reset_to(jnp.asarray(f[f"{kind}_object_xy"][e], jnp.float32),
+                        jnp.asarray(f[f"{kind}_goal"][e], jnp.float32))
+
+
+def policy(ctrl, state, t):
+    """A scripted action computed with NumPy (the same code as with jnp; eager jnp is slow)."""
+    obs, goal = np.asarray(state.obs["observation"]), np.asarray(state.obs["desired_goal"])
+    return jnp.asarray(ctrl(np, obs, goal, t), jnp.float32)
+
+
+def finite(state):
+    return all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree.leaves(state))
+
+
+# ------------------------------------------------------------------ FetchReach
+def test_reach_spec_and_reset():
+    env, _, _ = setup("FetchReach")
+    s = env.spec
+    assert s.observation_shape == (10,) and s.goal_shape == (3,) and s.episode_length == 50
+    assert s.action_space == Box(-1.0, 1.0, (4,))
+    st = env.reset(jax.random.PRNGKey(0))
+    g0 = env.initial_gripper_xpos
+    assert np.all(np.abs(np.asarray(st.sim.goal) - g0) <= 0.15 + 1e-6)
+    assert st.obs["observation"].shape == (10,) and float(st.done) == 0.0
+    # a stored state holds only qpos, qvel, warm start and goal
+    assert sum(x.size for x in jax.tree.leaves(st.sim)) == 9 + 9 + 9 + 3
+
+
+def test_reach_random_actions_match_reference():
+    env, step, host = setup("FetchReach")
+    f = fixture("FetchReach")
+    for e in range(2):
+        st = start(env, f, "rand", e)
+        host.reset_to(f["rand_object_xy"][e], f["rand_goal"][e])
+        ref = f["rand_obs"][e]
+        np.testing.assert_allclose(np.asarray(st.obs["observation"])[:3], ref[0, :3], atol=1e-3)
+        worst, worst_host = 0.0, 0.0
+        for t, a in enumerate(f["rand_actions"][e]):
+            st = step(st, jnp.asarray(a, jnp.float32))
+            o = np.asarray(st.obs["observation"])
+            worst = max(worst, np.abs(o[:3] - ref[t + 1, :3]).max())
+            worst_host = max(worst_host, np.abs(o - host.step(a)).max())
+        assert worst < 3e-3, worst          # gymnasium-robotics: within 3 mm over 50 steps
+        assert worst_host < 2e-4, worst_host  # MuJoCo C on the same model: float32 noise
+        assert float(st.done) == 1.0 and float(st.info["truncation"]) == 1.0
+
+
+def test_reach_scripted_success_matches_reference():
+    env, step, _ = setup("FetchReach")
+    f = fixture("FetchReach")
+    for e in range(2):
+        st = start(env, f, "scr", e)
+        for t in range(50):
+            st = step(st, policy(scripted.reach, st, t))
+        assert float(st.info["is_success"]) == f["scr_success"][e]
+
+
+def test_reach_bad_actions_are_clipped_and_flagged():
+    env, step, _ = setup("FetchReach")
+    st = env.reset_to(jnp.zeros(2), jnp.asarray(env.initial_gripper_xpos, jnp.float32))
+    big = step(st, jnp.array([5.0, -7.0, 3.0, 9.0]))
+    unit = step(st, jnp.array([1.0, -1.0, 1.0, 1.0]))
+    np.testing.assert_array_equal(np.asarray(big.obs["observation"]), np.asarray(unit.obs["observation"]))
+    nan = step(st, jnp.array([jnp.nan, 0.5, jnp.nan, 0.0]))
+    ref = step(st, jnp.array([0.0, 0.5, 0.0, 0.0]))
+    assert float(nan.info["invalid_action"]) == 1.0 and float(ref.info["invalid_action"]) == 0.0
+    np.testing.assert_array_equal(np.asarray(nan.sim.qpos), np.asarray(ref.sim.qpos))
+    assert finite(nan)
+    with pytest.raises(TypeError, match="shape"):
+        env.step(st, jnp.zeros(3))
+
+
+def test_reach_exploded_physics_is_reported_and_reset():
+    env, step, _ = setup("FetchReach")
+    st = env.reset_to(jnp.zeros(2), jnp.asarray(env.initial_gripper_xpos, jnp.float32))
+    for bad in (st.sim.replace(qvel=st.sim.qvel.at[2].set(jnp.nan)),
+                st.sim.replace(qvel=st.sim.qvel.at[0].set(1e6))):
+        out = step(st.replace(sim=bad), jnp.zeros(4))
+        assert float(out.info["physics_error"]) == 1.0
+        assert float(out.done) == 1.0 and float(out.info["truncation"]) == 1.0
+        assert finite(out)
+        np.testing.assert_allclose(np.asarray(out.sim.qpos), np.asarray(st.sim.qpos))
+    ok = step(st, jnp.zeros(4))
+    assert float(ok.info["physics_error"]) == 0.0 and float(ok.done) == 0.0
+
+
+def test_reach_with_goal_and_batched_reward():
+    env, step, _ = setup("FetchReach")
+    st = step(env.reset_to(jnp.zeros(2), jnp.zeros(3)), jnp.zeros(4))
+    g = env.achieved_goal(st)
+    rel = env.with_goal(st, g)
+    assert float(rel.reward) == 0.0 and float(rel.info["is_success"]) == 1.0
+    assert float(rel.done) == 0.0  # never terminal on success
+    far = env.with_goal(st, g + 1.0)
+    assert float(far.reward) == -1.0
+    ag = jnp.zeros((5, 6, 3))
+    d = np.array([0.0, 0.02, 0.049, 0.051, 0.08, 1.0], np.float32)
+    dg = ag.at[..., 0].set(d)
+    r = env.compute_reward(ag, dg)
+    assert r.shape == (5, 6)
+    np.testing.assert_array_equal(np.asarray(r[0]), -(d > 0.05).astype(np.float32))
+    np.testing.assert_array_equal(np.asarray(env.is_success(ag, dg)), np.asarray(r + 1))
+
+
+def test_reach_stored_state_resumes_exactly():
+    """The Interaction TEST restores a stored State and continues: same result as not stopping."""
+    env, step, _ = setup("FetchReach")
+    f = fixture("FetchReach")
+    st = start(env, f, "rand", 0)
+    acts = jnp.asarray(f["rand_actions"][0][:6], jnp.float32)
+    for a in acts[:3]:
+        st = step(st, a)
+    stored = jax.tree.map(np.asarray, st)            # e.g. in a replay buffer, on the host
+    for a in acts[3:]:
+        st = step(st, a)
+    again = jax.tree.map(jnp.asarray, stored)
+    for a in acts[3:]:
+        again = step(again, a)
+    chex.assert_trees_all_equal(st, again)
+
+
+# ------------------------------------------------------------------ FetchPush
+def test_push_reset_sampling():
+    env, _, _ = setup("FetchPush")
+    g0 = env.initial_gripper_xpos
+    reset = jax.jit(env.reset)
+    for k in range(3):
+        st = reset(jax.random.PRNGKey(k))
+        xy = np.asarray(st.obs["achieved_goal"])[:2]
+        assert 0.1 <= np.linalg.norm(xy - g0[:2]) and np.all(np.abs(xy - g0[:2]) <= 0.15 + 1e-6)
+        goal = np.asarray(st.sim.goal)
+        assert np.isclose(goal[2], env.height_offset) and np.all(np.abs(goal[:2] - g0[:2]) <= 0.15 + 1e-6)
+    assert st.obs["observation"].shape == (25,)
+
+
+def test_push_random_actions_match_reference():
+    env, step, host = setup("FetchPush")
+    f = fixture("FetchPush")
+    e = 1  # this episode touches the block at step 14
+    st = start(env, f, "rand", e)
+    host.reset_to(f["rand_object_xy"][e], f["rand_goal"][e])
+    ref = f["rand_obs"][e]
+    touch = int(np.argmax(f["rand_touch"][e]))
+    grip_err, obj_err_pre, host_err = 0.0, 0.0, 0.0
+    for t, a in enumerate(f["rand_actions"][e]):
+        st = step(st, jnp.asarray(a, jnp.float32))
+        o = np.asarray(st.obs["observation"])
+        h = host.step(a)
+        grip_err = max(grip_err, np.abs(o[:3] - ref[t + 1, :3]).max())
+        if t + 1 < touch:  # after contact the trajectories drift apart (chaotic contact)
+            obj_err_pre = max(obj_err_pre, np.abs(o[3:6] - ref[t + 1, 3:6]).max())
+            host_err = max(host_err, np.abs(o[:6] - h[:6]).max())
+    # MJX vs MuJoCo C differ by < 1 mm here: the fingers rest on the table and MJX's box-box
+    # collider returns a different contact set (4 points) than C's (up to 8)
+    assert grip_err < 3e-3 and obj_err_pre < 1e-3 and host_err < 2e-3, (grip_err, obj_err_pre, host_err)
+
+
+def test_push_scripted_success_matches_reference():
+    env, step, _ = setup("FetchPush")
+    f = fixture("FetchPush")
+    same = 0
+    for e in range(3):
+        st = start(env, f, "scr", e)
+        for t in range(50):
+            st = step(st, policy(scripted.push, st, t))
+        same += float(st.info["is_success"]) == f["scr_success"][e]
+    assert same >= 2
+
+
+# ------------------------------------------------------------------ FetchPickAndPlace
+def test_pick_and_place_scripted_grasp_matches_reference():
+    env, step, host = setup("FetchPickAndPlace")
+    f = fixture("FetchPickAndPlace")
+    e = 0
+    st = start(env, f, "scr", e)
+    o = host.reset_to(f["scr_object_xy"][e], f["scr_goal"][e])
+    worst = 0.0
+    for t in range(50):
+        a = policy(scripted.pick_and_place, st, t)
+        st = step(st, a)
+        o = host.step(np.asarray(a))
+        worst = max(worst, np.abs(np.asarray(st.obs["observation"])[:11] - o[:11]).max())
+    assert st.sim.kin_qpos is not None                 # stale kinematics as gymnasium-robotics
+    assert float(st.info["is_success"]) == f["scr_success"][e] == 1.0
+    np.testing.assert_allclose(np.asarray(st.obs["achieved_goal"]), f["scr_achieved"][e], atol=0.02)
+    assert worst < 5e-3, worst
