@@ -47,11 +47,8 @@ FIGURES = {
 
 
 @dataclasses.dataclass(frozen=True)
-class BitFlipExperiment:
+class BitFlipExperiment(common.ExperimentConfig):
     out: str = field("runs/bitflip", "run folder (summary.json, curves.json, PNG plots)")
-    overwrite: bool = field(False, "reuse a non-empty run folder")
-    seeds: int = field(10, "seeds, trained in parallel under vmap")
-    seed: int = field(0, "base PRNG seed")
     methods: str = field("fig1a", "comma-separated method names, 'fig1a' or 'all'")
     n_bits: int = field(11, "number of bits")
     episode_length: int = field(0, "steps per episode; 0 means n_bits + 3 (the authors' setting)")
@@ -62,8 +59,6 @@ class BitFlipExperiment:
     hidden: int = field(256, "hidden units of the one-layer Q and HID networks")
     gamma: float = field(0.99, "discount")
     epsilon: float = field(0.1, "epsilon-greedy exploration")
-    parallel_methods: int = field(1, "methods trained at once (host threads); >1 helps on a GPU")
-    preset: str = field("paper", "set by --preset")
 
     @property
     def steps_per_episode(self) -> int:
@@ -76,7 +71,8 @@ class BitFlipExperiment:
         return max(1, round(self.frames / chunk)) * self.eval_every
 
     def validate(self) -> None:
-        for name in ("seeds", "frames", "envs_per_iteration", "eval_every", "hidden"):
+        super().validate()
+        for name in ("frames", "envs_per_iteration", "eval_every", "hidden"):
             if getattr(self, name) < 1:
                 raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
         if self.update_ratio <= 0:

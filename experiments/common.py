@@ -18,7 +18,26 @@ import jax.numpy as jnp
 import numpy as np
 
 from hid_jax import runs
+from hid_jax.cli import field
 from hid_jax.discrete import DiscreteConfig, make_train, run
+
+
+@dataclasses.dataclass(frozen=True)
+class ExperimentConfig:
+    """The options every experiment has; each script subclasses it with its own."""
+
+    out: str = field("runs/experiment", "run folder (summary.json, curves.json, PNG plots)")
+    overwrite: bool = field(False, "reuse a non-empty run folder")
+    seeds: int = field(10, "seeds, trained in parallel under vmap")
+    seed: int = field(0, "base PRNG seed")
+    methods: str = field("all", "comma-separated method names or figure keys")
+    parallel_methods: int = field(1, "methods trained at once (host threads); >1 helps on a GPU")
+    preset: str = field("paper", "set by --preset")
+
+    def validate(self) -> None:
+        for name in ("seeds", "parallel_methods"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
 
 
 def select_methods(requested: str, methods: Mapping[str, Any], figures: Mapping[str, Sequence[str]]) -> list:

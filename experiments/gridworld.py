@@ -79,11 +79,8 @@ FIGURE_KEYS = {"fig3a": "Fig 3a: comparison", "fig3b": "Fig 3b: TEST functions",
 
 
 @dataclasses.dataclass(frozen=True)
-class GridWorldExperiment:
+class GridWorldExperiment(common.ExperimentConfig):
     out: str = field("runs/gridworld", "run folder (summary.json, curves.json, PNG plots)")
-    overwrite: bool = field(False, "reuse a non-empty run folder")
-    seeds: int = field(10, "seeds, trained in parallel under vmap")
-    seed: int = field(0, "base PRNG seed")
     methods: str = field("all", "comma-separated method names or figure keys (" + ", ".join(FIGURE_KEYS) + ")")
     size: int = field(16, "map size")
     episodes: int = field(500, "training episodes per method (one new map each)")
@@ -92,11 +89,10 @@ class GridWorldExperiment:
     eval_maps: int = field(1000, "fixed unseen evaluation maps")
     updates_per_episode: int = field(50, "gradient steps per collected episode (RL and HID each)")
     hid_epsilon: float = field(0.1, "epsilon of the behaviour policy when PCHID acts alone")
-    parallel_methods: int = field(1, "methods trained at once (host threads); >1 helps on a GPU")
-    preset: str = field("paper", "set by --preset")
 
     def validate(self) -> None:
-        for name in ("seeds", "episodes", "eval_every", "eval_maps", "updates_per_episode", "envs_per_iteration"):
+        super().validate()
+        for name in ("episodes", "eval_every", "eval_maps", "updates_per_episode", "envs_per_iteration"):
             if getattr(self, name) < 1:
                 raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
         if self.episodes % (self.eval_every) or self.eval_every % self.envs_per_iteration:

@@ -58,7 +58,7 @@ def _show(value: Any) -> str:
 def build_parser(cls: Type[T], presets: Mapping[str, Mapping[str, Any]], description: str = "",
                  prog: Optional[str] = None) -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog=prog, description=description,
-                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
     hints = typing.get_type_hints(cls)
     default_preset = next(iter(presets))
     parser.add_argument("--preset", choices=list(presets), default=default_preset,

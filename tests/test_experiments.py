@@ -1,0 +1,82 @@
+"""Experiment conventions: typed CLI with presets, exit code 2 on bad input, run folders, summary.json schema."""
+
+import dataclasses
+import json
+import subprocess
+import sys
+from typing import Tuple
+
+import pytest
+
+from experiments import bitflip, gridworld
+from hid_jax.cli import field, parse_config
+
+
+@dataclasses.dataclass(frozen=True)
+class Toy:
+    steps: int = field(10, "number of steps")
+    rate: float = field(0.5, "a rate")
+    name: str = field("a", "a name")
+    flag: bool = field(False, "a flag")
+    sizes: Tuple[int, ...] = field((1, 2), "sizes")
+
+    def validate(self):
+        if self.steps < 1:
+            raise ValueError(f"--steps must be >= 1, got {self.steps}")
+
+PRESETS = {"paper": {}, "quick": {"steps": 3, "name": "q"}}
+
+
+def test_cli_presets_and_overrides():
+    assert parse_config(Toy, PRESETS, []) == Toy()
+    assert parse_config(Toy, PRESETS, ["--preset", "quick"]) == Toy(steps=3, name="q")
+    assert parse_config(Toy, PRESETS, ["--preset", "quick", "--steps", "7", "--flag", "true", "--sizes", "4,5"]) == \
+        Toy(steps=7, name="q", flag=True, sizes=(4, 5))
+
+
+@pytest.mark.parametrize("argv, word", [(["--steps", "0"], "--steps"), (["--steps", "x"], "--steps"),
+                                        (["--flag", "maybe"], "--flag"), (["--preset", "huge"], "--preset"),
+                                        (["--unknown", "1"], "--unknown")])
+def test_cli_bad_values_exit_2_naming_the_option(argv, word, capsys):
+    with pytest.raises(SystemExit) as e:
+        parse_config(Toy, PRESETS, argv)
+    assert e.value.code == 2
+    assert word in capsys.readouterr().err
+
+
+def test_help_lists_every_option_with_default(capsys):
+    with pytest.raises(SystemExit) as e:
+        parse_config(gridworld.GridWorldExperiment, gridworld.PRESETS, ["--help"])
+    assert e.value.code == 0
+    out = capsys.readouterr().out
+    for f in dataclasses.fields(gridworld.GridWorldExperiment):
+        if f.name != "preset":
+            assert "--" + f.name.replace("_", "-") in out
+    assert "(default: 500)" in out and "quick=" in out
+
+
+@pytest.mark.parametrize("argv, word", [(["--methods", "nonsense"], "nonsense"), (["--episodes", "-5"], "episodes"),
+                                        (["--size", "3"], "size")])
+def test_gridworld_rejects_bad_options_before_compiling(argv, word):
+    proc = subprocess.run([sys.executable, "-m", "experiments.gridworld", *argv], capture_output=True, text=True,
+                          timeout=120)
+    assert proc.returncode == 2 and word in proc.stderr
+
+
+def test_bitflip_run_folder_and_summary_schema(tmp_path):
+    out = tmp_path / "run"
+    summary = bitflip.main(["--preset", "quick", "--n-bits", "4", "--frames", "640", "--eval-every", "5",
+                            "--methods", "HER,ID", "--seeds", "2", "--out", str(out)])
+    data = json.loads((out / "summary.json").read_text())
+    assert data == json.loads(json.dumps(summary))
+    assert {"experiment", "config", "device", "jax_version", "wall_clock_s", "methods"} <= set(data)
+    assert data["experiment"] == "bitflip" and set(data["methods"]) == {"HER", "ID"}
+    for r in data["methods"].values():
+        assert {"success_mean", "success_std", "seeds", "env_steps"} <= set(r)
+        assert r["seeds"] == 2 and 0.0 <= r["success_mean"] <= 1.0
+    assert (out / "fig1a_bitflip.png").stat().st_size > 0
+    assert (out / "methods" / "HER.json").exists()
+    # a non-empty run folder is never silently reused
+    with pytest.raises(SystemExit) as e:
+        bitflip.main(["--preset", "quick", "--n-bits", "4", "--out", str(out)])
+    assert e.value.code == 2
