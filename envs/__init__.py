@@ -24,6 +24,7 @@ _REGISTRY: Dict[str, Tuple[str, str]] = {
     "FetchPush": ("envs.fetch", "FetchPush"),
     "FetchSlide": ("envs.fetch", "FetchSlide"),
     "FetchPickAndPlace": ("envs.fetch", "FetchPickAndPlace"),
+    "PointReach": ("envs.point", "PointReach"),
 }
 
 

@@ -38,7 +38,7 @@ class Candidates:
 
     sim: Any  # (N, ...) s_t
     goal: jax.Array  # (N, G) g' = m(s_{t+k})
-    action: jax.Array  # (N,) a_t
+    action: jax.Array  # (N, ...) a_t: (N,) integers or (N, A) continuous actions
     k: jax.Array  # (N,) int32 horizon, 1..k_max
     valid: jax.Array  # (N,) bool: t + k <= L and k is in the active set
     trivial: jax.Array  # (N,) bool: s_t already achieves g'
@@ -46,7 +46,7 @@ class Candidates:
 
 def make_candidates(env: GoalEnv, episodes: Episodes, k_max: int, k_active: jax.Array) -> Candidates:
     """Every k-step pair for k = 1..k_max; ``valid`` also requires ``k <= k_active``."""
-    e, t_len = episodes.action.shape
+    e, t_len = episodes.action.shape[:2]
     t = jnp.arange(t_len)[None, :, None]
     k = jnp.arange(1, k_max + 1)[None, None, :]
     future = jnp.minimum(t + k, t_len)  # (1, T, K)
@@ -55,7 +55,7 @@ def make_candidates(env: GoalEnv, episodes: Episodes, k_max: int, k_active: jax.
     valid = (t + k <= episodes.length[:, None, None]) & (k <= k_active)
     shape = (e, t_len, k_max)
     sim = jax.tree.map(lambda x: jnp.broadcast_to(x[:, :t_len, None], shape + x.shape[2:]), episodes.sim)
-    action = jnp.broadcast_to(episodes.action[:, :, None], shape)
+    action = jnp.broadcast_to(episodes.action[:, :, None], shape + episodes.action.shape[2:])
     achieved_t = jnp.broadcast_to(episodes.achieved[:, :t_len, None], goal.shape)
     trivial = env.is_success(achieved_t, goal) > 0
     flat = lambda x: x.reshape((-1,) + x.shape[3:])

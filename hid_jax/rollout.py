@@ -16,7 +16,7 @@ from flax import struct
 
 from envs.core import GoalEnv, State
 
-# (params, obs_batch, key) -> actions (B,)
+# (params, obs_batch, key) -> actions (B,) discrete or (B, A) continuous
 Policy = Callable[[Any, dict, jax.Array], jax.Array]
 
 
@@ -27,7 +27,7 @@ class Episodes:
     sim:      (E, T+1, ...) env sim pytrees s_0 .. s_T (everything needed to restore)
     achieved: (E, T+1, G)  achieved goals m(s_t)
     goal:     (E, G)       the episode's desired goal
-    action:   (E, T)       action taken at s_t
+    action:   (E, T, ...)  action taken at s_t ((E, T) discrete, (E, T, A) continuous)
     reward:   (E, T)       reward of transition t -> t+1
     length:   (E,)         number of real steps L: states 0..L and actions 0..L-1 are valid
     success:  (E,)         1.0 if the episode reached its goal

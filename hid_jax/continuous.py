@@ -1,0 +1,521 @@
+"""One jitted training loop for the continuous-action methods: DDPG, DDPG+HER, PCHID/PEHID.
+
+    config = ContinuousConfig(rl="ddpg", her_prob=0.8, hid="pehid", k_max=3, combine="joint")
+    trainer = make_train(env, config)
+    runner, metrics = run(trainer, seed_keys)       # hid_jax.discrete.run: seeds vmapped
+
+A method is a config, as in :mod:`hid_jax.discrete`: ``rl`` in {"ddpg", "none"},
+``her_prob`` (0.8 = DDPG+HER with "future" relabelling), ``hid`` in {"none", "pchid",
+"pehid"} with ``test`` in {"interaction", "ground_truth", "one_step"} and ``k_max``,
+and when both RL and HID are on ``combine``:
+
+* ``"joint"``: one actor network, trained by the DDPG actor loss plus
+  ``hid_weight`` times the HID MSE on HID pairs;
+* ``"average"``: a separate HID network; the agent acts with
+  ``(1 - hid_weight) * actor + hid_weight * hid``.
+
+With ``rl="none"`` the HID network acts alone (plus the same exploration noise).
+One iteration is
+
+    rollout (num_envs episodes, behaviour policy) -> update the observation/goal
+    normaliser -> add to the episode replay -> relabel (all k-step HID pairs) ->
+    TEST -> add to the HID buffer -> ``updates_per_iteration`` gradient steps ->
+    one polyak update of the target networks
+
+inside ``lax.scan``; ``chunk`` runs ``eval_every`` iterations and then evaluates
+the deterministic policy on a fixed set of ``eval_episodes`` freshly sampled
+episodes, success being ``is_success`` at the last step (Plappert et al. 2018).
+
+DDPG follows the baselines HER settings (reference-facts.md): tanh actor scaled to
+the action box, critic on ``[obs, goal, action / max_u]``, running normalisation of
+observations and goals clipped to +-5, target Q clipped to ``[-1/(1-gamma), 0]``,
+action L2 penalty on the unit-scale action, exploration with probability
+``random_eps`` a uniform random action and otherwise actor + N(0, noise_eps),
+polyak-averaged targets updated once per iteration (baselines: once per cycle).
+
+Update-to-data ratio for parallel envs.  The reference cycle collects 38 episodes
+(2 per worker x 19 workers) and then takes 40 gradient steps of 256 transitions:
+about ``40 * 256 / (38 * 50) = 5.4`` sampled transitions per collected transition
+and 40 sequential gradient steps per cycle.  The defaults (``num_envs=38``,
+``updates_per_iteration=40``, ``batch_size=256``) are exactly that cycle.  With
+thousands of parallel envs, keep ``updates_per_iteration`` at 40 (gradient steps
+are sequential, so they set the wall-clock) and scale ``batch_size`` with
+``num_envs`` to keep the sampled-per-collected ratio near 5 (larger batches are
+almost free on a GPU); the number of gradient steps per env step then falls,
+which is the deliberate trade: as many env steps per second as possible, the
+same data reuse per transition.  ``replay_ratio`` reports the value of a config.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Callable, Dict, NamedTuple, Optional, Sequence, Tuple
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+
+from envs.core import Box, GoalEnv
+from hid_jax import hid as hidlib
+from hid_jax import losses, replay
+from hid_jax.discrete import run  # noqa: F401  (same semantics: seeds vmapped, host work between chunks)
+from hid_jax.rollout import collect_episodes, rollout_from
+
+RL_CHOICES = ("ddpg", "none")
+HID_CHOICES = ("none", "pchid", "pehid")
+TEST_CHOICES = ("interaction", "ground_truth", "one_step")
+COMBINE_CHOICES = ("joint", "average")
+
+
+@dataclasses.dataclass(frozen=True)
+class ContinuousConfig:
+    # --- method
+    rl: str = "ddpg"
+    her_prob: float = 0.0  # 0.8 = DDPG+HER
+    her_strategy: str = "future"  # or "final"
+    hid: str = "none"
+    test: str = "interaction"
+    k_max: int = 1
+    combine: str = "joint"
+    hid_weight: float = 1.0  # joint: weight of the HID loss; average: weight w of the HID action
+    # --- data
+    num_envs: int = 38  # episodes collected per iteration (baselines: 2 rollouts x 19 workers)
+    num_iterations: int = 500
+    updates_per_iteration: int = 40
+    eval_every: int = 50  # iterations per chunk; an evaluation ends every chunk
+    eval_episodes: int = 128
+    # --- DDPG
+    gamma: float = 0.98
+    actor_lr: float = 1e-3
+    critic_lr: float = 1e-3
+    batch_size: int = 256
+    polyak: float = 0.95
+    action_l2: float = 1.0
+    random_eps: float = 0.3
+    noise_eps: float = 0.2
+    clip_target: bool = True  # target Q clipped to [-1/(1-gamma), 0]
+    replay_transitions: int = 1_000_000
+    # --- normalisation
+    norm_clip: float = 5.0
+    norm_eps: float = 0.01  # floor of the std
+    # --- HID
+    hid_lr: float = 1e-3
+    hid_batch_size: int = 256
+    hid_buffer_size: int = 100_000  # per k slot (PCHID) / merged (PEHID)
+    k_growth_threshold: float = 0.03
+    k_growth_window: int = 100
+    # --- networks
+    hidden: Tuple[int, ...] = (256, 256, 256)
+
+    def validate(self) -> None:
+        def bad(field, why):
+            raise ValueError(f"ContinuousConfig.{field} {why}, got {getattr(self, field)!r}")
+
+        if self.rl not in RL_CHOICES:
+            bad("rl", f"must be one of {RL_CHOICES}")
+        if self.hid not in HID_CHOICES:
+            bad("hid", f"must be one of {HID_CHOICES}")
+        if self.test not in TEST_CHOICES:
+            bad("test", f"must be one of {TEST_CHOICES}")
+        if self.combine not in COMBINE_CHOICES:
+            bad("combine", f"must be one of {COMBINE_CHOICES}")
+        if self.rl == "none" and self.hid == "none":
+            bad("hid", "must be set when rl is 'none' (nothing would learn)")
+        if self.her_strategy not in replay.HER_STRATEGIES:
+            bad("her_strategy", f"must be one of {replay.HER_STRATEGIES}")
+        if not 0.0 <= self.her_prob <= 1.0:
+            bad("her_prob", "must be in [0, 1]")
+        if self.rl == "none" and self.her_prob > 0:
+            bad("her_prob", "needs rl='ddpg' (HER relabels the RL replay)")
+        for f in ("k_max", "num_envs", "num_iterations", "updates_per_iteration", "eval_every", "batch_size",
+                  "hid_batch_size", "hid_buffer_size", "k_growth_window", "replay_transitions"):
+            value = getattr(self, f)
+            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+                bad(f, "must be an int >= 1")
+        if self.num_iterations % self.eval_every:
+            bad("num_iterations", f"must be a multiple of eval_every ({self.eval_every})")
+        if not isinstance(self.eval_episodes, int) or self.eval_episodes < 100:
+            bad("eval_episodes", "must be an int >= 100 (Plappert et al. evaluate on at least 100 episodes)")
+        for f in ("gamma", "polyak"):
+            if not 0.0 <= getattr(self, f) < 1.0:
+                bad(f, "must be in [0, 1)")
+        if not 0.0 <= self.random_eps <= 1.0:
+            bad("random_eps", "must be in [0, 1]")
+        if self.combine == "average" and not 0.0 <= self.hid_weight <= 1.0:
+            bad("hid_weight", "must be in [0, 1] with combine='average' (it mixes the two actions)")
+        for f in ("actor_lr", "critic_lr", "hid_lr", "norm_clip", "norm_eps"):
+            if not getattr(self, f) > 0:
+                bad(f, "must be > 0")
+        for f in ("action_l2", "noise_eps", "hid_weight"):
+            if not getattr(self, f) >= 0:
+                bad(f, "must be >= 0")
+        if not self.hidden or any(not isinstance(w, int) or w < 1 for w in self.hidden):
+            bad("hidden", "must be a non-empty tuple of positive ints")
+
+    @property
+    def uses_rl(self) -> bool:
+        return self.rl == "ddpg"
+
+    @property
+    def uses_hid(self) -> bool:
+        return self.hid != "none"
+
+    @property
+    def shared_network(self) -> bool:
+        """Joint training: the actor is also the HID network."""
+        return self.uses_rl and self.uses_hid and self.combine == "joint"
+
+    def replay_ratio(self, episode_length: int) -> float:
+        """Transitions sampled by the RL updates per transition collected, per iteration."""
+        return self.updates_per_iteration * self.batch_size / (self.num_envs * episode_length)
+
+
+# --------------------------------------------------------------------------- normaliser
+@struct.dataclass
+class Normalizer:
+    """Running mean / variance of feature vectors (Chan et al.'s parallel update), as a pytree."""
+
+    count: jax.Array  # float32 scalar
+    mean: jax.Array  # (D,)
+    m2: jax.Array  # (D,) sum of squared deviations from the mean
+
+
+def normalizer_init(size: int) -> Normalizer:
+    return Normalizer(count=jnp.zeros((), jnp.float32), mean=jnp.zeros((size,), jnp.float32),
+                      m2=jnp.zeros((size,), jnp.float32))
+
+
+def normalizer_update(norm: Normalizer, x: jax.Array, mask: Optional[jax.Array] = None) -> Normalizer:
+    """Fold the rows of ``x`` (N, D) where ``mask`` (N,) into the statistics."""
+    x = x.astype(jnp.float32)
+    w = jnp.ones(x.shape[:1], jnp.float32) if mask is None else mask.astype(jnp.float32)
+    n_b = jnp.sum(w)
+    safe = jnp.maximum(n_b, 1.0)
+    mean_b = jnp.sum(w[:, None] * x, axis=0) / safe
+    m2_b = jnp.sum(w[:, None] * (x - mean_b) ** 2, axis=0)
+    n = norm.count + n_b
+    delta = mean_b - norm.mean
+    mean = norm.mean + delta * n_b / jnp.maximum(n, 1.0)
+    m2 = norm.m2 + m2_b + delta ** 2 * norm.count * n_b / jnp.maximum(n, 1.0)
+    return Normalizer(count=n, mean=mean, m2=m2)
+
+
+def normalizer_std(norm: Normalizer, eps: float) -> jax.Array:
+    return jnp.maximum(jnp.sqrt(norm.m2 / jnp.maximum(norm.count, 1.0)), eps)
+
+
+def normalize(norm: Normalizer, x: jax.Array, clip: float, eps: float) -> jax.Array:
+    """``(x - mean) / max(std, eps)`` clipped to ``[-clip, clip]``."""
+    return jnp.clip((x - norm.mean) / normalizer_std(norm, eps), -clip, clip)
+
+
+# --------------------------------------------------------------------------- losses
+def critic_targets(reward, terminal, gamma, next_q_target, clip_target: bool = True):
+    """``r + gamma * (1 - terminal) * Q'(s', pi'(s'))``, clipped to ``[-1/(1-gamma), 0]`` (rewards are <= 0)."""
+    y = reward + gamma * (1.0 - terminal) * next_q_target
+    if clip_target:
+        y = jnp.clip(y, -1.0 / (1.0 - gamma), 0.0)
+    return y
+
+
+def critic_loss(q, targets):
+    """Mean squared TD error against fixed ``targets``."""
+    return jnp.mean((q - jax.lax.stop_gradient(targets)) ** 2)
+
+
+def actor_loss(q_pi, unit_action, action_l2):
+    """``-mean Q(s, pi(s)) + action_l2 * mean(pi(s)^2)`` with the action in unit scale ([-1, 1])."""
+    return -jnp.mean(q_pi) + action_l2 * jnp.mean(unit_action ** 2)
+
+
+# --------------------------------------------------------------------------- networks
+class Actor(nn.Module):
+    """ReLU MLP with a tanh head: a unit-scale action in [-1, 1]^A."""
+
+    action_dim: int
+    hidden: Sequence[int] = (256, 256, 256)
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        for width in self.hidden:
+            x = nn.relu(nn.Dense(width)(x))
+        return jnp.tanh(nn.Dense(self.action_dim)(x))
+
+
+class Critic(nn.Module):
+    """ReLU MLP Q(x, u) on the features and the unit-scale action; one value per row."""
+
+    hidden: Sequence[int] = (256, 256, 256)
+
+    @nn.compact
+    def __call__(self, x: jax.Array, unit_action: jax.Array) -> jax.Array:
+        x = jnp.concatenate([x, unit_action], axis=-1)
+        for width in self.hidden:
+            x = nn.relu(nn.Dense(width)(x))
+        return nn.Dense(1)(x)[..., 0]
+
+
+# --------------------------------------------------------------------------- trainer
+@struct.dataclass
+class Runner:
+    """The complete training state of one seed."""
+
+    actor: Any
+    actor_target: Any
+    actor_opt: Any
+    critic: Any
+    critic_target: Any
+    critic_opt: Any
+    hid_params: Any
+    hid_opt: Any
+    obs_norm: Normalizer
+    goal_norm: Normalizer
+    replay: Any
+    hid_buffer: Any
+    schedule: hidlib.KSchedule
+    key: jax.Array
+    iteration: jax.Array
+    gradient_steps: jax.Array
+
+
+class Trainer(NamedTuple):
+    init: Callable[[jax.Array], Runner]
+    chunk: Callable[[Runner], Tuple[Runner, Dict[str, jax.Array]]]
+    config: ContinuousConfig
+    num_chunks: int
+
+
+def make_train(env: GoalEnv, config: ContinuousConfig, eval_key: Optional[jax.Array] = None) -> Trainer:
+    """Build ``init(key)`` and ``chunk(runner)`` for ``config`` on ``env`` (a Box action space).
+
+    The evaluation episodes start from ``config.eval_episodes`` resets drawn once from
+    ``eval_key`` (default a fixed key), the same set at every evaluation.
+    """
+    config.validate()
+    space = env.spec.action_space
+    if not isinstance(space, Box):
+        raise ValueError(f"make_train (continuous) needs a Box action space, {env.name} has {space}")
+    if config.test == "ground_truth" and config.uses_hid and not hasattr(env, "steps_to"):
+        raise ValueError(f"test='ground_truth' needs env.steps_to, which {env.name} lacks")
+    c = config
+    t_len = env.spec.episode_length
+    action_dim = int(jnp.prod(jnp.asarray(space.shape)))
+    center, half = (space.high + space.low) / 2.0, (space.high - space.low) / 2.0
+    to_unit = lambda a: (a - center) / half
+    from_unit = lambda u: (center + half * u).reshape(u.shape[:1] + space.shape)
+
+    eval_key = jax.random.key(10_007) if eval_key is None else eval_key
+    eval_states = jax.vmap(env.reset)(jax.random.split(eval_key, c.eval_episodes))
+
+    actor_net = Actor(action_dim, tuple(c.hidden))
+    critic_net = Critic(tuple(c.hidden))
+    actor_tx, critic_tx, hid_tx = optax.adam(c.actor_lr), optax.adam(c.critic_lr), optax.adam(c.hid_lr)
+    pchid = c.hid == "pchid"
+    num_slots = c.k_max if pchid else 1
+    replay_episodes = max(c.replay_transitions // t_len, c.num_envs)
+    rows = lambda x: x.reshape(x.shape[0], -1)
+
+    def features(obs_norm, goal_norm, obs):
+        o = normalize(obs_norm, rows(obs["observation"]), c.norm_clip, c.norm_eps)
+        g = normalize(goal_norm, rows(obs["desired_goal"]), c.norm_clip, c.norm_eps)
+        return jnp.concatenate([o, g], axis=-1)
+
+    # ---------------------------------------------------------------- acting
+    # Policy params: (actor, hid_params, obs_norm, goal_norm).
+    def mean_action(bundle, obs):
+        actor, hid_params, obs_norm, goal_norm = bundle
+        x = features(obs_norm, goal_norm, obs)
+        if not c.uses_rl:
+            return actor_net.apply(hid_params, x)
+        u = actor_net.apply(actor, x)
+        if c.uses_hid and c.combine == "average":
+            u = (1.0 - c.hid_weight) * u + c.hid_weight * actor_net.apply(hid_params, x)
+        return u
+
+    def deterministic(bundle, obs, key):
+        del key
+        return from_unit(mean_action(bundle, obs))
+
+    def behaviour(bundle, obs, key):
+        u = mean_action(bundle, obs)
+        k_noise, k_coin, k_rand = jax.random.split(key, 3)
+        noisy = jnp.clip(u + c.noise_eps * jax.random.normal(k_noise, u.shape), -1.0, 1.0)
+        random_u = jax.random.uniform(k_rand, u.shape, minval=-1.0, maxval=1.0)
+        explore = jax.random.uniform(k_coin, u.shape[:1]) < c.random_eps
+        return from_unit(jnp.where(explore[:, None], random_u, noisy))
+
+    def hid_policy(bundle, obs, key):
+        """The deterministic policy that HID trains (the actor when joint): the Interaction TEST's policy."""
+        del key
+        actor, hid_params, obs_norm, goal_norm = bundle
+        x = features(obs_norm, goal_norm, obs)
+        return from_unit(actor_net.apply(actor if c.shared_network else hid_params, x))
+
+    def bundle_of(runner: Runner):
+        return (runner.actor, runner.hid_params, runner.obs_norm, runner.goal_norm)
+
+    # ---------------------------------------------------------------- init
+    def init(key: jax.Array) -> Runner:
+        k_actor, k_critic, k_hid, k_ep, key = jax.random.split(key, 5)
+        example = jax.vmap(env.reset)(jax.random.split(jax.random.key(0), 1))
+        obs_dim = rows(example.obs["observation"]).shape[1]
+        goal_dim = rows(example.obs["desired_goal"]).shape[1]
+        x = jnp.zeros((1, obs_dim + goal_dim), jnp.float32)
+        u = jnp.zeros((1, action_dim), jnp.float32)
+        actor = actor_net.init(k_actor, x) if (c.uses_rl or c.shared_network) else None
+        critic = critic_net.init(k_critic, x, u) if c.uses_rl else None
+        hid_params = actor_net.init(k_hid, x) if (c.uses_hid and not c.shared_network) else None
+        obs_norm, goal_norm = normalizer_init(obs_dim), normalizer_init(goal_dim)
+        example_eps = collect_episodes(env, behaviour, (actor, hid_params, obs_norm, goal_norm), k_ep, 1)
+        item = {
+            "sim": jax.tree.map(lambda x: x[0, 0], example_eps.sim),
+            "goal": example_eps.achieved[0, 0],
+            "action": example_eps.action[0, 0],
+            "k": jnp.zeros((), jnp.int32),
+        }
+        return Runner(
+            actor=actor,
+            actor_target=actor if c.uses_rl else None,
+            actor_opt=actor_tx.init(actor) if c.uses_rl else None,
+            critic=critic,
+            critic_target=critic,
+            critic_opt=critic_tx.init(critic) if c.uses_rl else None,
+            hid_params=hid_params,
+            hid_opt=hid_tx.init(hid_params) if hid_params is not None else None,
+            obs_norm=obs_norm,
+            goal_norm=goal_norm,
+            replay=replay.episode_replay_init(example_eps, replay_episodes) if c.uses_rl else None,
+            hid_buffer=replay.item_buffer_init(item, num_slots, c.hid_buffer_size) if c.uses_hid else None,
+            schedule=hidlib.k_schedule_init(1 if pchid else c.k_max, c.k_growth_window),
+            key=key,
+            iteration=jnp.zeros((), jnp.int32),
+            gradient_steps=jnp.zeros((), jnp.int32),
+        )
+
+    # ---------------------------------------------------------------- normaliser, relabel + TEST
+    def update_normalizers(runner: Runner, episodes) -> Runner:
+        """Observation stats from every real state; goal stats from the desired goals and every
+        real achieved goal (the goals HER relabels to)."""
+        state_mask = jnp.arange(t_len + 1)[None, :] <= episodes.length[:, None]  # states 0..L
+        obs = jax.vmap(jax.vmap(env.observe))(episodes.sim)
+        flat = lambda x: x.reshape(x.shape[0] * x.shape[1], -1)
+        obs_norm = normalizer_update(runner.obs_norm, flat(obs["observation"]), state_mask.reshape(-1))
+        goals = jnp.concatenate([flat(episodes.achieved), rows(episodes.goal)])
+        mask = jnp.concatenate([state_mask.reshape(-1), jnp.ones(episodes.goal.shape[:1], bool)])
+        return runner.replace(obs_norm=obs_norm, goal_norm=normalizer_update(runner.goal_norm, goals, mask))
+
+    def relabel_and_test(runner: Runner, episodes, key):
+        cands = hidlib.make_candidates(env, episodes, c.k_max, runner.schedule.k)
+        usable = cands.valid & ~cands.trivial
+        if c.test == "interaction":
+            passed = hidlib.interaction_test(env, hid_policy, bundle_of(runner), key, cands, c.k_max)
+        elif c.test == "ground_truth":
+            passed = hidlib.ground_truth_test(env, cands)
+        else:
+            passed = hidlib.one_step_test(cands)
+        accepted = usable & passed
+        metrics = {}
+        if hasattr(env, "steps_to"):
+            truth = hidlib.ground_truth_test(env, cands)
+            metrics.update(hidlib.test_quality(passed, truth, usable & (cands.k >= 2)))
+        per_k = jnp.sum(accepted[:, None] & (cands.k[:, None] == jnp.arange(1, c.k_max + 1)[None]), axis=0)
+        metrics["accepted_per_k"] = per_k.astype(jnp.float32)
+        items = {"sim": cands.sim, "goal": cands.goal, "action": cands.action, "k": cands.k}
+        slot = cands.k - 1 if pchid else jnp.zeros_like(cands.k)
+        return replay.item_buffer_add(runner.hid_buffer, items, slot, accepted), metrics
+
+    # ---------------------------------------------------------------- one gradient step
+    def critic_loss_fn(critic, runner: Runner, x, u, reward, terminal, next_x):
+        next_u = actor_net.apply(runner.actor_target, next_x)
+        targets = critic_targets(reward, terminal, c.gamma, critic_net.apply(runner.critic_target, next_x, next_u),
+                                 c.clip_target)
+        q = critic_net.apply(critic, x, u)
+        return critic_loss(q, targets), jnp.mean(q)
+
+    def actor_loss_fn(actor, critic, x, hid_x, hid_u, hid_valid):
+        # One call of the actor on [RL batch (, HID batch)]: fewer, larger kernels.
+        b = x.shape[0]
+        both = jnp.concatenate([x, hid_x]) if c.shared_network else x
+        out = actor_net.apply(actor, both)
+        pi = out[:b]
+        rl = actor_loss(critic_net.apply(critic, x, pi), pi, c.action_l2)
+        hid_loss = losses.hid_mse(out[b:], hid_u, hid_valid) if c.shared_network else jnp.zeros(())
+        return rl + c.hid_weight * hid_loss, (rl, hid_loss)
+
+    def hid_loss_fn(hid_params, x, u, valid):
+        return losses.hid_mse(actor_net.apply(hid_params, x), u, valid)
+
+    def gradient_step(runner: Runner, key):
+        k_rl, k_hid = jax.random.split(key)
+        metrics = {}
+        feats = lambda obs: features(runner.obs_norm, runner.goal_norm, obs)
+        hid_loss = jnp.zeros(())
+        if c.uses_hid:
+            active = jnp.arange(num_slots) < (runner.schedule.k if pchid else num_slots)
+            items, valid = replay.item_buffer_sample(runner.hid_buffer, k_hid, c.hid_batch_size, active)
+            hid_x = feats(jax.vmap(env.observe)(items["sim"], items["goal"]))
+            hid_u = to_unit(rows(items["action"]))
+        if c.uses_rl:
+            batch = replay.episode_replay_sample(runner.replay, env, k_rl, c.batch_size, c.her_prob, c.her_strategy)
+            x, next_x, u = feats(batch.obs), feats(batch.next_obs), to_unit(rows(batch.action))
+            (c_loss, q_mean), c_grads = jax.value_and_grad(critic_loss_fn, has_aux=True)(
+                runner.critic, runner, x, u, batch.reward, batch.terminal, next_x)
+            # Both gradients at the pre-update parameters, as baselines does.
+            args = (hid_x, hid_u, valid) if c.shared_network else (x, u, jnp.zeros(x.shape[:1], bool))
+            (_, (a_loss, joint_hid)), a_grads = jax.value_and_grad(actor_loss_fn, has_aux=True)(
+                runner.actor, runner.critic, x, *args)
+            updates, critic_opt = critic_tx.update(c_grads, runner.critic_opt, runner.critic)
+            critic = optax.apply_updates(runner.critic, updates)
+            updates, actor_opt = actor_tx.update(a_grads, runner.actor_opt, runner.actor)
+            actor = optax.apply_updates(runner.actor, updates)
+            runner = runner.replace(actor=actor, actor_opt=actor_opt, critic=critic, critic_opt=critic_opt)
+            metrics.update(critic_loss=c_loss, actor_loss=a_loss, q_mean=q_mean)
+            hid_loss = joint_hid
+        if c.uses_hid and not c.shared_network:
+            hid_loss, grads = jax.value_and_grad(hid_loss_fn)(runner.hid_params, hid_x, hid_u, valid)
+            updates, hid_opt = hid_tx.update(grads, runner.hid_opt, runner.hid_params)
+            runner = runner.replace(hid_params=optax.apply_updates(runner.hid_params, updates), hid_opt=hid_opt)
+        if c.uses_hid:
+            metrics["hid_loss"] = hid_loss
+            if pchid:
+                # Only losses from real (non-empty-buffer) batches count towards convergence.
+                sched = hidlib.k_schedule_update(runner.schedule, hid_loss, c.k_max, c.k_growth_threshold)
+                sched = jax.tree.map(lambda new, old: jnp.where(valid[0], new, old), sched, runner.schedule)
+                runner = runner.replace(schedule=sched)
+        return runner.replace(gradient_steps=runner.gradient_steps + 1), metrics
+
+    def polyak_update(target, online):
+        return jax.tree.map(lambda t, p: c.polyak * t + (1.0 - c.polyak) * p, target, online)
+
+    # ---------------------------------------------------------------- one iteration
+    def iteration(runner: Runner, _):
+        key, k_roll, k_test, k_upd = jax.random.split(runner.key, 4)
+        runner = runner.replace(key=key)
+        episodes = collect_episodes(env, behaviour, bundle_of(runner), k_roll, c.num_envs)
+        metrics = {"episode_return": jnp.mean(episodes.returns()), "episode_success": jnp.mean(episodes.success)}
+        runner = update_normalizers(runner, episodes)
+        if c.uses_rl:
+            runner = runner.replace(replay=replay.episode_replay_add(runner.replay, episodes))
+        if c.uses_hid:
+            buf, test_metrics = relabel_and_test(runner, episodes, k_test)
+            runner = runner.replace(hid_buffer=buf)
+            metrics.update(test_metrics)
+        runner, upd = jax.lax.scan(gradient_step, runner, jax.random.split(k_upd, c.updates_per_iteration))
+        metrics.update({name: jnp.mean(v) for name, v in upd.items()})
+        if c.uses_rl:
+            runner = runner.replace(actor_target=polyak_update(runner.actor_target, runner.actor),
+                                    critic_target=polyak_update(runner.critic_target, runner.critic))
+        metrics["k"] = runner.schedule.k.astype(jnp.float32)
+        return runner.replace(iteration=runner.iteration + 1), metrics
+
+    def evaluate(runner: Runner) -> Dict[str, jax.Array]:
+        episodes = rollout_from(env, deterministic, bundle_of(runner), jax.random.key(0), eval_states, t_len)
+        return {"eval_success": jnp.mean(episodes.success)}  # is_success at the last step
+
+    def chunk(runner: Runner):
+        runner, metrics = jax.lax.scan(iteration, runner, None, length=c.eval_every)
+        return runner, {"train": metrics, **evaluate(runner)}
+
+    return Trainer(init=init, chunk=chunk, config=c, num_chunks=c.num_iterations // c.eval_every)

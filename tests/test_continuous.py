@@ -1,0 +1,201 @@
+"""Continuous control: PointReach, the DDPG / HID losses by hand, the normaliser, and every
+continuous method solving PointReach on a small CPU budget; configs fail loudly; no retracing."""
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import envs
+from hid_jax import hid as hidlib
+from hid_jax import losses
+from hid_jax.continuous import (ContinuousConfig, critic_loss, critic_targets, actor_loss, make_train,
+                                normalize, normalizer_init, normalizer_std, normalizer_update, run)
+from hid_jax.rollout import collect_episodes
+
+BASE = dict(num_envs=16, num_iterations=200, eval_every=50, updates_per_iteration=40, batch_size=128,
+            hid_batch_size=128, hidden=(64, 64), replay_transitions=20_000, hid_buffer_size=20_000)
+HER = dict(her_prob=0.8)
+METHODS = {  # name -> (config, iterations)
+    "DDPG+HER": (HER, 200),
+    "PEHID-3 interaction": (dict(rl="none", hid="pehid", k_max=3, test="interaction"), 100),
+    "PEHID-3 ground truth": (dict(rl="none", hid="pehid", k_max=3, test="ground_truth"), 100),
+    "PCHID-3 interaction": (dict(rl="none", hid="pchid", k_max=3, test="interaction", k_growth_window=20), 100),
+    "HER+PEHID joint": (dict(HER, hid="pehid", k_max=3, combine="joint", hid_weight=0.1), 200),
+    "HER+PEHID average": (dict(HER, hid="pehid", k_max=3, combine="average", hid_weight=0.5), 200),
+}
+
+
+@pytest.fixture(scope="module")
+def point():
+    return envs.make("PointReach")
+
+
+# --------------------------------------------------------------------------- the env
+def test_point_reach_dynamics_reward_and_ground_truth(point):
+    assert point.spec.action_space.shape == (2,) and point.spec.episode_length == 20
+    assert not point.terminate_on_success
+    s = point.restore(point.reset(jax.random.key(0)).sim.replace(pos=jnp.array([0.0, 0.0])), jnp.array([0.5, 0.0]))
+    assert float(s.reward) == -1.0 and float(s.info["is_success"]) == 0.0
+    # the displacement is capped at max_step (0.2) and the position clipped to the box
+    s1 = point.step(s, jnp.array([1.0, 1.0]))
+    np.testing.assert_allclose(s1.sim.pos, [0.2 / np.sqrt(2)] * 2, rtol=1e-6)
+    s2 = point.step(s, jnp.array([5.0, 0.0]))  # clipped to the action box first
+    np.testing.assert_allclose(s2.sim.pos, [0.2, 0.0], rtol=1e-6)
+    corner = point.step(point.restore(s.sim.replace(pos=jnp.array([0.95, -0.95]))), jnp.array([1.0, -1.0]))
+    np.testing.assert_allclose(corner.sim.pos, [1.0, -1.0])
+    # distance 0.5, threshold 0.05: two steps get to 0.1, the third below 0.05
+    assert int(point.steps_to(s.sim, s.sim.goal)) == 3
+    for _ in range(2):
+        s = point.step(s, jnp.array([1.0, 0.0]))
+        assert float(s.info["is_success"]) == 0.0
+    s = point.step(s, jnp.array([0.5, 0.0]))  # a full step would overshoot to distance 0.1
+    assert float(s.info["is_success"]) == 1.0 and float(s.reward) == 0.0 and float(s.done) == 0.0
+    assert int(point.steps_to(s.sim, s.sim.goal)) == 0
+
+
+def test_point_reach_steps_to_matches_straight_line_rollouts(point):
+    starts = jax.vmap(point.reset)(jax.random.split(jax.random.key(1), 64))
+    truth = np.asarray(jax.vmap(point.steps_to)(starts.sim, starts.sim.goal))
+    state, first = starts, np.where(np.asarray(starts.info["is_success"]) > 0, 0, -1)
+    for step in range(1, 21):
+        toward = state.sim.goal - state.sim.pos
+        # full steps toward the goal, the last one landing on it
+        toward = toward / jnp.maximum(jnp.linalg.norm(toward, axis=-1, keepdims=True), 0.2)
+        state = jax.vmap(point.step)(state, toward.astype(jnp.float32))
+        first = np.where((first < 0) & (np.asarray(state.info["is_success"]) > 0), step, first)
+    np.testing.assert_array_equal(first, truth)
+    assert truth.max() <= 15  # every goal is reachable within an episode
+
+
+@pytest.mark.parametrize("field, value", [("episode_length", 0), ("max_step", 0.0), ("threshold", -1.0),
+                                          ("threshold", "0.05")])
+def test_point_reach_bad_config_names_the_field(field, value):
+    with pytest.raises(ValueError, match=field):
+        envs.make("PointReach", **{field: value})
+
+
+def test_candidates_carry_continuous_actions(point):
+    eps = collect_episodes(point, lambda p, obs, k: jax.random.uniform(k, (obs["observation"].shape[0], 2),
+                                                                       minval=-1, maxval=1),
+                           None, jax.random.key(0), 3)
+    cands = hidlib.make_candidates(point, eps, 4, jnp.asarray(4))
+    assert cands.action.shape == (3 * 20 * 4, 2)
+    np.testing.assert_array_equal(cands.action.reshape(3, 20, 4, 2)[:, :, 2], eps.action)
+
+
+# --------------------------------------------------------------------------- losses and normaliser
+def test_critic_targets_by_hand():
+    reward = jnp.array([-1.0, 0.0, -1.0, -1.0])
+    terminal = jnp.array([0.0, 1.0, 0.0, 0.0])
+    next_q = jnp.array([-10.0, -30.0, 5.0, -100.0])
+    # gamma 0.9: clip range [-10, 0]
+    y = critic_targets(reward, terminal, 0.9, next_q)
+    np.testing.assert_allclose(y, [-1 - 9.0, 0.0, 0.0, -10.0], rtol=1e-6)
+    np.testing.assert_allclose(critic_targets(reward, terminal, 0.9, next_q, clip_target=False),
+                               [-10.0, 0.0, 3.5, -91.0], rtol=1e-6)
+    np.testing.assert_allclose(critic_loss(jnp.array([-9.0, 1.0, 0.0, -8.0]), y), (1 + 1 + 0 + 4) / 4)
+    grad = jax.grad(lambda t: critic_loss(jnp.zeros(4), t))(y)
+    np.testing.assert_array_equal(grad, 0.0)  # targets are fixed
+
+
+def test_actor_loss_with_action_penalty_by_hand():
+    q_pi = jnp.array([-2.0, -4.0])
+    u = jnp.array([[0.5, -1.0], [0.0, 0.5]])
+    # -mean(q) = 3; mean(u^2) = (0.25 + 1 + 0 + 0.25) / 4 = 0.375
+    np.testing.assert_allclose(actor_loss(q_pi, u, 1.0), 3.0 + 0.375)
+    np.testing.assert_allclose(actor_loss(q_pi, u, 0.0), 3.0)
+
+
+def test_hid_mse_by_hand():
+    pred = jnp.array([[0.5, -1.0], [0.0, 0.5]])
+    target = jnp.array([[0.0, 0.0], [1.0, 0.5]])
+    np.testing.assert_allclose(losses.hid_mse(pred, target), (1.25 + 1.0) / 2)
+    np.testing.assert_allclose(losses.hid_mse(pred, target, jnp.array([False, True])), 1.0)
+
+
+def test_normalizer_matches_numpy():
+    rng = np.random.default_rng(0)
+    chunks = [rng.normal(3.0, 2.0, (n, 3)).astype(np.float32) for n in (5, 40, 1, 17)]
+    masks = [rng.random(len(x)) < 0.7 for x in chunks]
+    norm = normalizer_init(3)
+    update = jax.jit(normalizer_update)
+    for x, m in zip(chunks, masks):
+        norm = update(norm, jnp.asarray(x), jnp.asarray(m))
+    kept = np.concatenate([x[m] for x, m in zip(chunks, masks)])
+    assert float(norm.count) == len(kept)
+    np.testing.assert_allclose(norm.mean, kept.mean(0), rtol=1e-5)
+    np.testing.assert_allclose(normalizer_std(norm, 1e-2), kept.std(0), rtol=1e-4)
+    x = jnp.array([[3.0, 3.0, 1000.0]])
+    expected = np.clip((np.asarray(x) - kept.mean(0)) / kept.std(0), -5, 5)
+    np.testing.assert_allclose(normalize(norm, x, 5.0, 1e-2), expected, rtol=1e-4)
+    assert float(normalize(norm, x, 5.0, 1e-2)[0, 2]) == 5.0
+    # a constant feature is scaled by the eps floor, not divided by zero
+    const = normalizer_update(normalizer_init(1), jnp.ones((4, 1)))
+    np.testing.assert_allclose(normalize(const, jnp.array([[1.5]]), 5.0, 0.01), [[5.0]])
+    empty = normalizer_update(normalizer_init(2), jnp.ones((3, 2)), jnp.zeros(3, bool))
+    assert float(empty.count) == 0 and np.isfinite(np.asarray(empty.mean)).all()
+
+
+# --------------------------------------------------------------------------- training
+@pytest.mark.parametrize("name", list(METHODS))
+def test_method_solves_point_reach(point, name):
+    extra, iterations = METHODS[name]
+    trainer = make_train(point, ContinuousConfig(**{**BASE, "num_iterations": iterations}, **extra))
+    _, metrics = run(trainer, jax.random.split(jax.random.key(0), 1))
+    success = float(metrics["eval_success"][0, -1])
+    assert success >= 0.9, f"{name}: deterministic last-step success {success:.2f}"
+    if "PCHID" in name:
+        assert float(metrics["train"]["k"][0, -1, -1]) > 1  # K grew during training
+    if "interaction" in name:  # the TEST is checked against PointReach's exact steps_to
+        assert float(np.mean(metrics["train"]["test_accuracy"][0, -1])) > 0.5
+
+
+def test_ddpg_without_her_stays_low(point):
+    """Sparse rewards: plain DDPG rarely sees a success on this budget (the HER paper's point)."""
+    trainer = make_train(point, ContinuousConfig(**BASE))
+    _, metrics = run(trainer, jax.random.split(jax.random.key(0), 1))
+    assert np.isfinite(np.asarray(metrics["train"]["critic_loss"])).all()
+    assert float(metrics["eval_success"][0, -1]) < 0.5
+
+
+def test_seeds_are_independent_and_reproducible(point):
+    config = ContinuousConfig(**{**BASE, "num_iterations": 10, "eval_every": 5}, her_prob=0.8)
+    trainer = make_train(point, config)
+    keys = jax.random.split(jax.random.key(3), 2)
+    _, a = run(trainer, keys)
+    _, b = run(trainer, keys)
+    chex.assert_trees_all_equal(a, b)  # same seed, same device: identical metrics
+    ret = np.asarray(a["train"]["critic_loss"])
+    assert not np.array_equal(ret[0], ret[1])
+
+
+def test_chunk_does_not_retrace(point):
+    config = ContinuousConfig(**{**BASE, "num_iterations": 6, "eval_every": 2, "updates_per_iteration": 2},
+                              her_prob=0.8, hid="pchid", k_max=2, test="interaction", combine="joint")
+    trainer = make_train(point, config)
+    traced = chex.assert_max_traces(n=1)(trainer.chunk)
+    chunk = jax.jit(jax.vmap(traced))
+    runner = jax.jit(jax.vmap(trainer.init))(jax.random.split(jax.random.key(0), 2))
+    for _ in range(3):
+        runner, _ = chunk(runner)
+
+
+@pytest.mark.parametrize("bad, field", [
+    (dict(rl="ppo"), "rl"), (dict(hid="hid"), "hid"), (dict(test="rnd"), "test"),
+    (dict(combine="binary_ir"), "combine"), (dict(rl="none"), "hid"), (dict(her_prob=1.5), "her_prob"),
+    (dict(rl="none", hid="pehid", her_prob=0.8), "her_prob"), (dict(k_max=0), "k_max"),
+    (dict(num_iterations=10, eval_every=3), "num_iterations"), (dict(eval_episodes=10), "eval_episodes"),
+    (dict(polyak=1.0), "polyak"), (dict(gamma=1.0), "gamma"), (dict(random_eps=1.5), "random_eps"),
+    (dict(hid="pehid", combine="average", hid_weight=2.0), "hid_weight"), (dict(noise_eps=-0.1), "noise_eps"),
+    (dict(batch_size=0), "batch_size"), (dict(hidden=()), "hidden"), (dict(actor_lr=0.0), "actor_lr"),
+])
+def test_bad_config_names_the_field(point, bad, field):
+    with pytest.raises(ValueError, match=field):
+        make_train(point, ContinuousConfig(**bad))
+
+
+def test_needs_a_box_action_space():
+    with pytest.raises(ValueError, match="Box"):
+        make_train(envs.make("BitFlip", n_bits=3), ContinuousConfig())
