@@ -60,6 +60,7 @@ from flax import struct
 from envs.core import Box, GoalEnv
 from hid_jax import hid as hidlib
 from hid_jax import losses, replay
+from hid_jax.hid import MethodFlags
 from hid_jax.discrete import run  # noqa: F401  (same semantics: seeds vmapped, host work between chunks)
 from hid_jax.rollout import collect_episodes, rollout_from
 
@@ -70,7 +71,7 @@ COMBINE_CHOICES = ("joint", "average")
 
 
 @dataclasses.dataclass(frozen=True)
-class ContinuousConfig:
+class ContinuousConfig(MethodFlags):
     # --- method
     rl: str = "ddpg"
     her_prob: float = 0.0  # 0.8 = DDPG+HER
@@ -154,19 +155,6 @@ class ContinuousConfig:
         if not self.hidden or any(not isinstance(w, int) or w < 1 for w in self.hidden):
             bad("hidden", "must be a non-empty tuple of positive ints")
 
-    @property
-    def uses_rl(self) -> bool:
-        return self.rl == "ddpg"
-
-    @property
-    def uses_hid(self) -> bool:
-        return self.hid != "none"
-
-    @property
-    def shared_network(self) -> bool:
-        """Joint training: the actor is also the HID network."""
-        return self.uses_rl and self.uses_hid and self.combine == "joint"
-
     def replay_ratio(self, episode_length: int) -> float:
         """Transitions sampled by the RL updates per transition collected, per iteration."""
         return self.updates_per_iteration * self.batch_size / (self.num_envs * episode_length)
@@ -209,25 +197,6 @@ def normalizer_std(norm: Normalizer, eps: float) -> jax.Array:
 def normalize(norm: Normalizer, x: jax.Array, clip: float, eps: float) -> jax.Array:
     """``(x - mean) / max(std, eps)`` clipped to ``[-clip, clip]``."""
     return jnp.clip((x - norm.mean) / normalizer_std(norm, eps), -clip, clip)
-
-
-# --------------------------------------------------------------------------- losses
-def critic_targets(reward, terminal, gamma, next_q_target, clip_target: bool = True):
-    """``r + gamma * (1 - terminal) * Q'(s', pi'(s'))``, clipped to ``[-1/(1-gamma), 0]`` (rewards are <= 0)."""
-    y = reward + gamma * (1.0 - terminal) * next_q_target
-    if clip_target:
-        y = jnp.clip(y, -1.0 / (1.0 - gamma), 0.0)
-    return y
-
-
-def critic_loss(q, targets):
-    """Mean squared TD error against fixed ``targets``."""
-    return jnp.mean((q - jax.lax.stop_gradient(targets)) ** 2)
-
-
-def actor_loss(q_pi, unit_action, action_l2):
-    """``-mean Q(s, pi(s)) + action_l2 * mean(pi(s)^2)`` with the action in unit scale ([-1, 1])."""
-    return -jnp.mean(q_pi) + action_l2 * jnp.mean(unit_action ** 2)
 
 
 # --------------------------------------------------------------------------- networks
@@ -429,10 +398,10 @@ def make_train(env: GoalEnv, config: ContinuousConfig, eval_key: Optional[jax.Ar
     # ---------------------------------------------------------------- one gradient step
     def critic_loss_fn(critic, runner: Runner, x, u, reward, terminal, next_x):
         next_u = actor_net.apply(runner.actor_target, next_x)
-        targets = critic_targets(reward, terminal, c.gamma, critic_net.apply(runner.critic_target, next_x, next_u),
+        targets = losses.critic_targets(reward, terminal, c.gamma, critic_net.apply(runner.critic_target, next_x, next_u),
                                  c.clip_target)
         q = critic_net.apply(critic, x, u)
-        return critic_loss(q, targets), jnp.mean(q)
+        return losses.critic_loss(q, targets), jnp.mean(q)
 
     def actor_loss_fn(actor, critic, x, hid_x, hid_u, hid_valid):
         # One call of the actor on [RL batch (, HID batch)]: fewer, larger kernels.
@@ -440,7 +409,7 @@ def make_train(env: GoalEnv, config: ContinuousConfig, eval_key: Optional[jax.Ar
         both = jnp.concatenate([x, hid_x]) if c.shared_network else x
         out = actor_net.apply(actor, both)
         pi = out[:b]
-        rl = actor_loss(critic_net.apply(critic, x, pi), pi, c.action_l2)
+        rl = losses.actor_loss(critic_net.apply(critic, x, pi), pi, c.action_l2)
         hid_loss = losses.hid_mse(out[b:], hid_u, hid_valid) if c.shared_network else jnp.zeros(())
         return rl + c.hid_weight * hid_loss, (rl, hid_loss)
 

@@ -40,7 +40,7 @@ COMBINE_CHOICES = ("joint", "average", "binary_ir", "continuous_ir")
 
 
 @dataclasses.dataclass(frozen=True)
-class DiscreteConfig:
+class DiscreteConfig(hidlib.MethodFlags):
     # --- method
     rl: str = "dqn"
     her_prob: float = 0.0
@@ -104,19 +104,6 @@ class DiscreteConfig:
             bad("num_iterations", f"must be a multiple of eval_every ({self.eval_every})")
         if not 0.0 <= self.epsilon <= 1.0:
             bad("epsilon", "must be in [0, 1]")
-
-    @property
-    def uses_rl(self) -> bool:
-        return self.rl == "dqn"
-
-    @property
-    def uses_hid(self) -> bool:
-        return self.hid != "none"
-
-    @property
-    def shared_network(self) -> bool:
-        """Joint training: one network trained by TD and HID losses."""
-        return self.uses_rl and self.uses_hid and self.combine == "joint"
 
 
 @struct.dataclass

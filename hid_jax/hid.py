@@ -32,6 +32,23 @@ from hid_jax.rollout import Episodes, Policy, first_success_step
 TESTS = ("interaction", "rnd", "ground_truth", "one_step")
 
 
+class MethodFlags:
+    """Derived flags shared by the trainers' configs (fields ``rl``, ``hid``, ``combine``)."""
+
+    @property
+    def uses_rl(self) -> bool:
+        return self.rl != "none"
+
+    @property
+    def uses_hid(self) -> bool:
+        return self.hid != "none"
+
+    @property
+    def shared_network(self) -> bool:
+        """Joint training: one network trained by the RL and the HID losses."""
+        return self.uses_rl and self.uses_hid and self.combine == "joint"
+
+
 @struct.dataclass
 class Candidates:
     """All (episode, t, k) HID pairs of a batch of episodes, flattened to N = E*T*K rows."""

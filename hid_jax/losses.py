@@ -46,6 +46,25 @@ def intrinsic_reward(hid_logits, action, kind: str, scale: float):
     return scale * agree
 
 
+# --- DDPG (Plappert et al. settings) ---------------------------------------------
+def critic_targets(reward, terminal, gamma, next_q_target, clip_target: bool = True):
+    """``r + gamma * (1 - terminal) * Q'(s', pi'(s'))``, clipped to ``[-1/(1-gamma), 0]`` (rewards are <= 0)."""
+    y = reward + gamma * (1.0 - terminal) * next_q_target
+    if clip_target:
+        y = jnp.clip(y, -1.0 / (1.0 - gamma), 0.0)
+    return y
+
+
+def critic_loss(q, targets):
+    """Mean squared TD error against fixed ``targets``."""
+    return jnp.mean((q - jax.lax.stop_gradient(targets)) ** 2)
+
+
+def actor_loss(q_pi, unit_action, action_l2):
+    """``-mean Q(s, pi(s)) + action_l2 * mean(pi(s)^2)`` with the action in unit scale ([-1, 1])."""
+    return -jnp.mean(q_pi) + action_l2 * jnp.mean(unit_action ** 2)
+
+
 def masked_mean(x, mask=None):
     if mask is None:
         return jnp.mean(x)

@@ -10,8 +10,9 @@ import pytest
 import envs
 from hid_jax import hid as hidlib
 from hid_jax import losses
-from hid_jax.continuous import (ContinuousConfig, critic_loss, critic_targets, actor_loss, make_train,
-                                normalize, normalizer_init, normalizer_std, normalizer_update, run)
+from hid_jax.continuous import (ContinuousConfig, make_train, normalize, normalizer_init, normalizer_std,
+                                normalizer_update, run)
+from hid_jax.losses import actor_loss, critic_loss, critic_targets
 from hid_jax.rollout import collect_episodes
 
 BASE = dict(num_envs=16, num_iterations=200, eval_every=50, updates_per_iteration=40, batch_size=128,
