@@ -61,7 +61,7 @@ from envs.core import Box, GoalEnv
 from hid_jax import hid as hidlib
 from hid_jax import losses, replay
 from hid_jax.hid import MethodFlags
-from hid_jax.discrete import run  # noqa: F401  (same semantics: seeds vmapped, host work between chunks)
+from hid_jax.discrete import Trainer, run  # noqa: F401  (run: same semantics, seeds vmapped, host work between chunks)
 from hid_jax.rollout import collect_episodes, rollout_from
 
 RL_CHOICES = ("ddpg", "none")
@@ -247,13 +247,6 @@ class Runner:
     key: jax.Array
     iteration: jax.Array
     gradient_steps: jax.Array
-
-
-class Trainer(NamedTuple):
-    init: Callable[[jax.Array], Runner]
-    chunk: Callable[[Runner], Tuple[Runner, Dict[str, jax.Array]]]
-    config: ContinuousConfig
-    num_chunks: int
 
 
 def make_train(env: GoalEnv, config: ContinuousConfig, eval_key: Optional[jax.Array] = None) -> Trainer:

@@ -127,9 +127,11 @@ class Runner:
 
 
 class Trainer(NamedTuple):
-    init: Callable[[jax.Array], Runner]
-    chunk: Callable[[Runner], Tuple[Runner, Dict[str, jax.Array]]]
-    config: DiscreteConfig
+    """What ``make_train`` returns (both trainers): pure ``init`` / ``chunk`` plus sizes."""
+
+    init: Callable[[jax.Array], Any]
+    chunk: Callable[[Any], Tuple[Any, Dict[str, jax.Array]]]
+    config: Any
     num_chunks: int
 
 
