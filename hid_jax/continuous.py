@@ -370,23 +370,13 @@ def make_train(env: GoalEnv, config: ContinuousConfig, eval_key: Optional[jax.Ar
 
     def relabel_and_test(runner: Runner, episodes, key):
         cands = hidlib.make_candidates(env, episodes, c.k_max, runner.schedule.k)
-        usable = cands.valid & ~cands.trivial
         if c.test == "interaction":
             passed = hidlib.interaction_test(env, hid_policy, bundle_of(runner), key, cands, c.k_max)
         elif c.test == "ground_truth":
             passed = hidlib.ground_truth_test(env, cands)
         else:
             passed = hidlib.one_step_test(cands)
-        accepted = usable & passed
-        metrics = {}
-        if hasattr(env, "steps_to"):
-            truth = hidlib.ground_truth_test(env, cands)
-            metrics.update(hidlib.test_quality(passed, truth, usable & (cands.k >= 2)))
-        per_k = jnp.sum(accepted[:, None] & (cands.k[:, None] == jnp.arange(1, c.k_max + 1)[None]), axis=0)
-        metrics["accepted_per_k"] = per_k.astype(jnp.float32)
-        items = {"sim": cands.sim, "goal": cands.goal, "action": cands.action, "k": cands.k}
-        slot = cands.k - 1 if pchid else jnp.zeros_like(cands.k)
-        return replay.item_buffer_add(runner.hid_buffer, items, slot, accepted), metrics
+        return hidlib.store_accepted(env, runner.hid_buffer, cands, passed, c.k_max, slot_per_k=pchid)
 
     # ---------------------------------------------------------------- one gradient step
     def critic_loss_fn(critic, runner: Runner, x, u, reward, terminal, next_x):

@@ -244,7 +244,6 @@ def make_train(env: GoalEnv, config: DiscreteConfig, eval_states: Optional[State
     def relabel_and_test(runner: Runner, episodes, key):
         k_active = runner.schedule.k
         cands = hidlib.make_candidates(env, episodes, c.k_max, k_active)
-        usable = cands.valid & ~cands.trivial
         if c.test == "interaction":
             passed = hidlib.interaction_test(env, greedy_hid, (runner.q_params, runner.hid_params), key, cands, c.k_max)
         elif c.test == "rnd":
@@ -255,17 +254,7 @@ def make_train(env: GoalEnv, config: DiscreteConfig, eval_states: Optional[State
             passed = hidlib.ground_truth_test(env, cands)
         else:
             passed = hidlib.one_step_test(cands)
-        accepted = usable & passed
-        metrics = {}
-        if hasattr(env, "steps_to"):
-            truth = hidlib.ground_truth_test(env, cands)
-            metrics.update(hidlib.test_quality(passed, truth, usable & (cands.k >= 2)))
-        per_k = jnp.sum(accepted[:, None] & (cands.k[:, None] == jnp.arange(1, c.k_max + 1)[None]), axis=0)
-        metrics["accepted_per_k"] = per_k.astype(jnp.float32)
-        items = {"sim": cands.sim, "goal": cands.goal, "action": cands.action, "k": cands.k}
-        slot = cands.k - 1 if pchid else jnp.zeros_like(cands.k)
-        buf = replay.item_buffer_add(runner.hid_buffer, items, slot, accepted)
-        return buf, metrics
+        return hidlib.store_accepted(env, runner.hid_buffer, cands, passed, c.k_max, slot_per_k=pchid)
 
     # ---------------------------------------------------------------- one gradient step
     def q_loss_fn(q_params, runner: Runner, batch: replay.Transitions, hid_obs, hid_action, hid_valid):

@@ -27,6 +27,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from envs.core import GoalEnv
+from hid_jax import replay
 from hid_jax.rollout import Episodes, Policy, first_success_step
 
 TESTS = ("interaction", "rnd", "ground_truth", "one_step")
@@ -135,6 +136,27 @@ def test_quality(accepted: jax.Array, truth: jax.Array, considered: jax.Array) -
         "test_positives": f(positives),
         "test_hits": f(hits),
     }
+
+
+def store_accepted(env: GoalEnv, buffer: replay.ItemBuffer, cands: Candidates, passed: jax.Array, k_max: int,
+                   slot_per_k: bool) -> Tuple[replay.ItemBuffer, Dict[str, jax.Array]]:
+    """Add the usable candidates that ``passed`` the TEST to the HID buffer; report TEST metrics.
+
+    ``slot_per_k``: PCHID's B_1..B_K (slot k - 1); otherwise PEHID's one merged slot.
+    Where the env knows true distances (``steps_to``), accuracy and recall against
+    ground truth over the k >= 2 candidates are reported too.
+    """
+    usable = cands.valid & ~cands.trivial
+    accepted = usable & passed
+    metrics = {}
+    if hasattr(env, "steps_to"):
+        truth = ground_truth_test(env, cands)
+        metrics.update(test_quality(passed, truth, usable & (cands.k >= 2)))
+    per_k = jnp.sum(accepted[:, None] & (cands.k[:, None] == jnp.arange(1, k_max + 1)[None]), axis=0)
+    metrics["accepted_per_k"] = per_k.astype(jnp.float32)
+    items = {"sim": cands.sim, "goal": cands.goal, "action": cands.action, "k": cands.k}
+    slot = cands.k - 1 if slot_per_k else jnp.zeros_like(cands.k)
+    return replay.item_buffer_add(buffer, items, slot, accepted), metrics
 
 
 # --------------------------------------------------------------------------- PCHID's K
