@@ -33,10 +33,12 @@ from hid_jax import hid as hidlib
 from hid_jax import losses, replay
 from hid_jax.networks import Embedding, make_network
 from hid_jax.rollout import collect_episodes, first_success_step
+from hid_jax.training import Trainer, run  # noqa: F401  (the shared chunk loop, re-exported)
 
 RL_CHOICES = ("dqn", "none")
 HID_CHOICES = ("none", "pchid", "pehid")
 COMBINE_CHOICES = ("joint", "average", "binary_ir", "continuous_ir")
+VIN_CONVS = ("auto", "lax", "shift", "im2col")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -104,6 +106,8 @@ class DiscreteConfig(hidlib.MethodFlags):
             bad("num_iterations", f"must be a multiple of eval_every ({self.eval_every})")
         if not 0.0 <= self.epsilon <= 1.0:
             bad("epsilon", "must be in [0, 1]")
+        if self.vin_conv not in VIN_CONVS:
+            bad("vin_conv", f"must be one of {VIN_CONVS}")
 
 
 @struct.dataclass
@@ -124,15 +128,6 @@ class Runner:
     key: jax.Array
     iteration: jax.Array
     gradient_steps: jax.Array
-
-
-class Trainer(NamedTuple):
-    """What ``make_train`` returns (both trainers): pure ``init`` / ``chunk`` plus sizes."""
-
-    init: Callable[[jax.Array], Any]
-    chunk: Callable[[Any], Tuple[Any, Dict[str, jax.Array]]]
-    config: Any
-    num_chunks: int
 
 
 def _greedy(apply_scores):
@@ -351,21 +346,3 @@ def make_train(env: GoalEnv, config: DiscreteConfig, eval_states: Optional[State
         return runner, {"train": metrics, **evaluate(runner)}
 
     return Trainer(init=init, chunk=chunk, config=c, num_chunks=c.num_iterations // c.eval_every)
-
-
-def run(trainer: Trainer, keys: jax.Array, on_chunk: Optional[Callable[[int, Dict], None]] = None):
-    """Train all seeds (``keys``, one per seed) in parallel; returns (runner, stacked metrics).
-
-    Host work happens only between jitted chunks (``on_chunk(i, metrics)``, e.g. a
-    progress display), never per environment step.
-    """
-    runner = jax.jit(jax.vmap(trainer.init))(keys)
-    chunk = jax.jit(jax.vmap(trainer.chunk))
-    history = []
-    for i in range(trainer.num_chunks):
-        runner, metrics = chunk(runner)
-        history.append(metrics)
-        if on_chunk is not None:
-            on_chunk(i, metrics)
-    stacked = jax.tree.map(lambda *xs: jnp.stack(xs, axis=1), *history)  # (seeds, chunks, ...)
-    return runner, stacked

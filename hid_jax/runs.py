@@ -6,14 +6,26 @@ Every experiment writes ``RUN_DIR/summary.json``::
      "methods": {METHOD: {"success_mean", "success_std", "seeds", "env_steps", ...}}}
 
 plus ``curves.json`` (per-method curves, mean and std over seeds) and PNG plots.
+While training it keeps::
+
+    RUN_DIR/config.json            the experiment config (``--resume RUN_DIR`` reads it back)
+    RUN_DIR/metrics.jsonl, .csv    one line per evaluation point per method (:class:`MetricsLog`)
+    RUN_DIR/checkpoints/METHOD/    checkpoints of each method (:mod:`hid_jax.checkpoint`)
+
+Exit codes of the experiment CLIs: 0 done; 2 bad options, a run folder that would be
+overwritten, or a missing / corrupt / incompatible checkpoint; 128 + signal (130 SIGINT,
+143 SIGTERM) stopped by a signal after saving a checkpoint.
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import os
+import shutil
 import sys
+import threading
 import time
 from pathlib import Path
 from typing import Any, Dict, Iterable, List, Mapping, Optional, Sequence
@@ -23,18 +35,89 @@ import numpy as np
 
 
 class RunDirExists(SystemExit):
-    pass
+    """Exit code 2: the run folder cannot be used as asked (exists, or has nothing to resume)."""
 
 
-def prepare_run_dir(out: str, overwrite: bool) -> Path:
-    """Create ``out``; refuse (exit code 2) to reuse a non-empty folder unless ``overwrite``."""
+CONFIG_FILE = "config.json"
+CHECKPOINTS = "checkpoints"
+METRICS_JSONL = "metrics.jsonl"
+METRICS_CSV = "metrics.csv"
+
+
+def _refuse(message: str) -> None:
+    print(f"error: {message}", file=sys.stderr)
+    raise RunDirExists(2)
+
+
+def prepare_run_dir(out: str, overwrite: bool, resume: bool = False) -> Path:
+    """Create ``out`` for a fresh run, or check it for ``resume``; exit code 2 when it can't be used.
+
+    Fresh: a non-empty folder is refused unless ``overwrite``, which first deletes its
+    checkpoints and metric logs (the files this project writes there; nothing else).
+    Resume: ``out`` must be a run folder (``config.json``) with at least one checkpoint.
+    """
     path = Path(out)
+    if overwrite and resume:
+        _refuse("--overwrite and --resume exclude each other (overwrite starts afresh, resume continues)")
+    if resume:
+        from hid_jax import checkpoint
+
+        if not (path / CONFIG_FILE).is_file():
+            _refuse(f"cannot resume {path}: it is not a run folder (no {CONFIG_FILE})")
+        ckpts = path / CHECKPOINTS
+        if not ckpts.is_dir() or not any(checkpoint.latest_step(d) for d in ckpts.iterdir() if d.is_dir()):
+            _refuse(f"cannot resume {path}: it holds no checkpoint yet; start it again with --overwrite true")
+        return path
     if path.exists() and any(path.iterdir()) and not overwrite:
-        print(f"error: run folder {path} already exists and is not empty; pass --overwrite true "
-              f"or choose another --out", file=sys.stderr)
-        raise RunDirExists(2)
+        _refuse(f"run folder {path} already exists and is not empty; pass --overwrite true to start it "
+                f"afresh, --resume {path} to continue it, or choose another --out")
+    if overwrite and path.is_dir():
+        for name in (CHECKPOINTS, "methods", "tb"):
+            shutil.rmtree(path / name, ignore_errors=True)
+        for name in (METRICS_JSONL, METRICS_CSV, CONFIG_FILE, "summary.json", "curves.json"):
+            (path / name).unlink(missing_ok=True)
     path.mkdir(parents=True, exist_ok=True)
     return path
+
+
+def save_config(run_dir: Path, config: Any) -> None:
+    """``RUN_DIR/config.json``: the experiment config, read back by ``--resume``."""
+    write_json(Path(run_dir) / CONFIG_FILE, config)
+
+
+def load_config(run_dir: Path) -> Dict[str, Any]:
+    path = Path(run_dir) / CONFIG_FILE
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError) as err:
+        _refuse(f"cannot read {path}: {err}")
+
+
+def checkpoint_dir(run_dir: Path, method: str) -> Path:
+    """Where a method's checkpoints live: ``RUN_DIR/checkpoints/<method, file-safe>``."""
+    return Path(run_dir) / CHECKPOINTS / safe_name(method)
+
+
+def safe_name(name: str) -> str:
+    return name.replace(" ", "_").replace("/", "_")
+
+
+@contextlib.contextmanager
+def exit_codes(run_dir: Optional[Path] = None):
+    """Turn a CheckpointError into exit code 2 and a stop by signal into 128 + signal, with a message
+    (naming ``--resume run_dir`` as the way to continue)."""
+    from hid_jax.checkpoint import CheckpointError
+    from hid_jax.training import Interrupted
+
+    try:
+        yield
+    except CheckpointError as err:
+        print(f"error: {err}", file=sys.stderr)
+        raise SystemExit(2) from err
+    except Interrupted as stop:
+        hint = f"; continue with --resume {run_dir}" if run_dir is not None and stop.saved else ""
+        print(f"interrupted: {stop}{hint}", file=sys.stderr)
+        raise SystemExit(stop.exit_code) from stop
 
 
 def device_description() -> str:
@@ -124,7 +207,7 @@ class Progress:
         )
         self._task = self._progress.add_task(description, total=total, status="")
         self._plain = not sys.stdout.isatty()  # logs and CI: one plain line per update instead of a live bar
-        self._done, self._total, self._start = 0, total, time.time()
+        self._done, self._total, self._start, self._skipped = 0, total, time.time(), 0
 
     def __enter__(self):
         self._progress.__enter__()
@@ -141,8 +224,142 @@ class Progress:
         self._done += 1
         if self._plain:
             elapsed = time.time() - self._start
-            eta = elapsed / self._done * (self._total - self._done)
+            eta = elapsed / max(self._done - self._skipped, 1) * (self._total - self._done)
             print(f"[{self._done}/{self._total} {elapsed:6.0f}s eta {eta:5.0f}s] {description or ''}: {status}", flush=True)
+
+    def skip(self, n: int, description: Optional[str] = None) -> None:
+        """Count ``n`` units done earlier (chunks restored by a resume) without letting them speed up the ETA."""
+        if n <= 0:
+            return
+        self._done += n
+        self._skipped += n
+        self._start = time.time()
+        # reset (not advance): rich's speed estimate must not see n units done in no time
+        self._progress.reset(self._task, total=self._total, completed=self._done,
+                             description=description or self._progress.tasks[0].description, status="resumed")
 
     def reset(self, total: int, description: str) -> None:
         self._progress.reset(self._task, total=total, description=description, status="")
+
+
+_log_lock = threading.Lock()
+CSV_COLUMNS = ("method", "chunk", "episodes", "env_steps", "eval_success_mean", "eval_success_std",
+               "eval_success_per_seed", "train_return_mean", "train_success_mean", "k_mean", "wall_s")
+
+
+class MetricsLog:
+    """``RUN_DIR/metrics.jsonl`` and ``metrics.csv``: one line per evaluation point of one method.
+
+    A JSON line holds method, chunk (evaluations done), episodes, env_steps, the eval
+    success (mean, std, per seed), the mean of every training metric of the chunk
+    (``train_<name>``, e.g. ``train_return_mean`` / ``k_mean`` for the last K) and wall_s
+    (training time of this method, carried over a resume).  Thread-safe: several methods
+    may share one run folder.  ``tensorboard=True`` also writes scalars to RUN_DIR/tb/METHOD.
+    """
+
+    def __init__(self, run_dir, method: str, episodes_per_chunk: int, env_steps_per_chunk: int,
+                 tensorboard: bool = False):
+        self.run_dir, self.method = Path(run_dir), method
+        self.episodes_per_chunk, self.env_steps_per_chunk = episodes_per_chunk, env_steps_per_chunk
+        self._wall_offset, self._start = 0.0, time.time()
+        self._tb = None
+        if tensorboard:
+            try:
+                from tensorboardX import SummaryWriter
+            except ImportError as err:
+                raise ValueError("--tensorboard needs the tensorboardX package (pip install tensorboardX)") from err
+            self._tb = SummaryWriter(str(self.run_dir / "tb" / safe_name(method)))
+
+    @property
+    def wall_s(self) -> float:
+        """Training time of this method so far, over all sessions (resumes included)."""
+        return self._wall_offset + time.time() - self._start
+
+    def record(self, i: int, metrics: Mapping[str, Any]) -> Dict[str, Any]:
+        """The log line for chunk ``i`` (0-based) from ``run``'s per-chunk metrics (seeds leading)."""
+        m = jax.device_get(metrics)
+        success = np.asarray(m["eval_success"], np.float64).reshape(-1)
+        train = {k: np.asarray(v, np.float64) for k, v in m.get("train", {}).items()}
+        rec: Dict[str, Any] = {
+            "method": self.method, "chunk": i + 1, "episodes": (i + 1) * self.episodes_per_chunk,
+            "env_steps": (i + 1) * self.env_steps_per_chunk,
+            "eval_success_mean": float(success.mean()), "eval_success_std": float(success.std()),
+            "eval_success_per_seed": success.tolist(),
+        }
+        if "episode_return" in train:
+            rec["train_return_mean"] = float(train["episode_return"].mean())
+        if "episode_success" in train:
+            rec["train_success_mean"] = float(train["episode_success"].mean())
+        if "k" in train:
+            rec["k_mean"] = float(train["k"][..., -1].mean())  # K at the end of the chunk
+        for name, v in train.items():
+            if name not in ("episode_return", "episode_success", "k") and v.ndim == 2:
+                rec["train_" + name] = float(v.mean())
+        rec["wall_s"] = round(self.wall_s, 3)
+        return rec
+
+    def append(self, i: int, metrics: Mapping[str, Any]) -> Dict[str, Any]:
+        rec = self.record(i, metrics)
+        with _log_lock:
+            jsonl, csv = self.run_dir / METRICS_JSONL, self.run_dir / METRICS_CSV
+            with jsonl.open("a") as f:
+                f.write(json.dumps(rec) + "\n")
+            new = not csv.exists()
+            with csv.open("a") as f:
+                if new:
+                    f.write(",".join(CSV_COLUMNS) + "\n")
+                f.write(_csv_row(rec) + "\n")
+        if self._tb is not None:
+            for name, v in rec.items():
+                if isinstance(v, float) and name != "wall_s":
+                    self._tb.add_scalar(name, v, rec["episodes"])
+            self._tb.flush()
+        return rec
+
+    def truncate(self, chunks_done: int) -> None:
+        """Before resuming at ``chunks_done``: drop this method's lines past it (no duplicates after
+        the resumed chunks are logged again) and carry its wall time on."""
+        with _log_lock:
+            lines = read_metrics(self.run_dir)
+            keep = [r for r in lines if r.get("method") != self.method or r.get("chunk", 0) <= chunks_done]
+            mine = [r for r in keep if r.get("method") == self.method]
+            self._wall_offset = float(mine[-1].get("wall_s", 0.0)) if mine else 0.0
+            self._start = time.time()
+            if (self.run_dir / METRICS_JSONL).exists():
+                write_text(self.run_dir / METRICS_JSONL, "".join(json.dumps(r) + "\n" for r in keep))
+                write_text(self.run_dir / METRICS_CSV,
+                           ",".join(CSV_COLUMNS) + "\n" + "".join(_csv_row(r) + "\n" for r in keep))
+
+
+def read_metrics(run_dir) -> List[Dict[str, Any]]:
+    """The lines of ``RUN_DIR/metrics.jsonl`` (a torn last line from a crash is skipped)."""
+    path = Path(run_dir) / METRICS_JSONL
+    if not path.exists():
+        return []
+    out = []
+    for line in path.read_text().splitlines():
+        try:
+            out.append(json.loads(line))
+        except ValueError:
+            continue
+    return out
+
+
+def _csv_row(rec: Mapping[str, Any]) -> str:
+    def cell(v):
+        if v is None:
+            return ""
+        if isinstance(v, list):
+            return '"' + " ".join(f"{x:g}" for x in v) + '"'
+        if isinstance(v, str):
+            return '"' + v.replace('"', '""') + '"'
+        return f"{v:g}" if isinstance(v, float) else str(v)
+
+    return ",".join(cell(rec.get(c)) for c in CSV_COLUMNS)
+
+
+def write_text(path: Path, text: str) -> None:
+    """Write atomically (temp file + rename)."""
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)

@@ -1,0 +1,184 @@
+"""The chunk loop every trainer shares, with checkpoint / resume and clean stops on signals.
+
+    trainer = make_train(env, config)                   # hid_jax.discrete or hid_jax.continuous
+    runner, metrics = run(trainer, seed_keys)           # seeds vmapped; metrics (seeds, chunks, ...)
+
+    ckpt = checkpoint.Checkpointing("runs/x/checkpoints/DQN", every=5, fingerprint={"env": ...})
+    with stop_on_signals():                             # SIGINT / SIGTERM -> save after this chunk, raise Interrupted
+        runner, metrics = run(trainer, seed_keys, on_chunk, checkpoint=ckpt)
+
+A chunk (``trainer.chunk``: ``eval_every`` jitted iterations and an evaluation) is the
+unit of work, of host interaction and of checkpointing: between chunks the host may
+report progress (``on_chunk``), save the runner pytree + chunk counter + metric history,
+and stop.  Resuming restores exactly those and continues the same loop, so a resumed run
+is bit-identical to an uninterrupted one on the same device.  Nothing runs on the host
+inside a chunk.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import signal
+import threading
+from typing import Any, Callable, Dict, NamedTuple, Optional, Tuple
+
+import jax
+import jax.numpy as jnp
+
+
+class Trainer(NamedTuple):
+    """What ``make_train`` returns (both trainers): pure ``init`` / ``chunk`` plus sizes."""
+
+    init: Callable[[jax.Array], Any]
+    chunk: Callable[[Any], Tuple[Any, Dict[str, jax.Array]]]
+    config: Any
+    num_chunks: int
+
+
+# ------------------------------------------------------------------ stopping on signals
+
+class Interrupted(Exception):
+    """Raised by :func:`run` after a stop request, once the current chunk is done (and saved).
+
+    ``exit_code`` is the shell convention 128 + signal number (130 for SIGINT, 143 for
+    SIGTERM); ``chunk`` is the number of chunks done; ``saved`` whether a checkpoint holds them.
+    """
+
+    def __init__(self, signum: int, chunk: int, saved: bool, directory: Optional[str] = None):
+        self.signum, self.chunk, self.saved, self.directory = signum, chunk, saved, directory
+        self.exit_code = 128 + int(signum)
+        if directory is None:
+            where = "nothing saved (checkpointing is off)"
+        else:
+            where = f"checkpoint saved in {directory}" if saved else f"nothing to save yet for {directory}"
+        super().__init__(f"stopped by {_signal_name(signum)} after chunk {chunk}; {where}")
+
+
+def _signal_name(signum: int) -> str:
+    try:
+        return signal.Signals(signum).name
+    except ValueError:
+        return f"signal {signum}"
+
+
+_stop_lock = threading.Lock()
+_stop_signum: Optional[int] = None
+
+
+def request_stop(signum: int = signal.SIGTERM) -> None:
+    """Ask every running :func:`run` loop (all threads) to save and stop after its current chunk."""
+    global _stop_signum
+    with _stop_lock:
+        if _stop_signum is None:
+            _stop_signum = int(signum)
+
+
+def stop_requested() -> Optional[int]:
+    """The signal number of a pending stop request, or None."""
+    return _stop_signum
+
+
+def clear_stop() -> None:
+    global _stop_signum
+    with _stop_lock:
+        _stop_signum = None
+
+
+@contextlib.contextmanager
+def stop_on_signals(signals=(signal.SIGINT, signal.SIGTERM)):
+    """While active, SIGINT / SIGTERM request a stop instead of killing the process.
+
+    A second SIGINT while the first is pending raises KeyboardInterrupt (the way out of a
+    long compile).  Handlers are restored and the request cleared on exit.  Only the main
+    thread can install handlers; elsewhere this is a no-op.
+    """
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def handler(signum, frame):
+        del frame
+        if signum == signal.SIGINT and stop_requested() is not None:
+            raise KeyboardInterrupt
+        request_stop(signum)
+
+    previous = {s: signal.signal(s, handler) for s in signals}
+    try:
+        yield
+    finally:
+        for s, h in previous.items():
+            signal.signal(s, h)
+        clear_stop()
+
+
+# ------------------------------------------------------------------ the loop
+
+def _jitted(trainer: Trainer):
+    """``jit(vmap(init))`` and ``jit(vmap(chunk))``, made once per trainer: running the same
+    trainer again (a resume in the same process, another length) does not recompile."""
+    cached = getattr(trainer.chunk, "_hid_jax_jitted", None)
+    if cached is not None and cached[0] is trainer.init:
+        return cached[1], cached[2]
+    init, chunk = jax.jit(jax.vmap(trainer.init)), jax.jit(jax.vmap(trainer.chunk))
+    try:
+        trainer.chunk._hid_jax_jitted = (trainer.init, init, chunk)
+    except AttributeError:  # e.g. a bound method: no cache
+        pass
+    return init, chunk
+
+
+def run(trainer: Trainer, keys: jax.Array, on_chunk: Optional[Callable[[int, Dict], None]] = None,
+        checkpoint: Optional[Any] = None):
+    """Train all seeds (``keys``, one per seed) in parallel; returns (runner, stacked metrics).
+
+    Host work happens only between jitted chunks (``on_chunk(i, metrics)`` for each new
+    chunk ``i``, e.g. a progress display or the metrics log), never per environment step.
+    ``checkpoint`` (a :class:`hid_jax.checkpoint.Checkpointing`) saves the runner, the chunk
+    counter and the metric history every ``every`` chunks, at the end and on a stop request;
+    with ``resume`` it first restores the latest checkpoint (or raises CheckpointError).
+    A stop request (:func:`stop_on_signals`) ends the loop after the current chunk with
+    :class:`Interrupted`.  Metrics are stacked as (seeds, chunks, ...).
+    """
+    init, chunk = _jitted(trainer)
+    manager = None
+    if checkpoint is None:
+        runner, start, history = init(keys), 0, []
+    else:
+        from hid_jax import checkpoint as ckpt_lib
+
+        abstract = jax.eval_shape(init, keys)  # traced, not compiled: a refused resume costs no compile
+        manager = ckpt_lib.open_manager(checkpoint, trainer, keys, abstract)
+        if checkpoint.resume:
+            try:
+                runner, start, history = manager.restore(abstract, jax.eval_shape(chunk, abstract)[1])
+            except BaseException:
+                manager.close()
+                raise
+        else:
+            runner, start, history = init(keys), 0, []
+    try:
+        if stop_requested() is not None and start < trainer.num_chunks:  # stopped before this run began
+            raise Interrupted(stop_requested(), start, manager is not None and start > 0,
+                              str(checkpoint.directory) if manager is not None else None)
+        for i in range(start, trainer.num_chunks):
+            runner, metrics = chunk(runner)
+            history.append(metrics)
+            if on_chunk is not None:
+                on_chunk(i, metrics)
+            done = i + 1
+            signum = stop_requested()
+            if manager is not None and (done % checkpoint.every == 0 or done == trainer.num_chunks
+                                        or signum is not None):
+                manager.save(done, runner, history)
+            if signum is not None and done < trainer.num_chunks:
+                if manager is not None:
+                    manager.wait()
+                raise Interrupted(signum, done, manager is not None,
+                                  str(checkpoint.directory) if manager is not None else None)
+    finally:
+        if manager is not None:
+            manager.close()  # waits for a pending asynchronous save
+    if not history:
+        raise ValueError("run: the trainer has no chunks to run (num_chunks == 0)")
+    stacked = jax.tree.map(lambda *xs: jnp.stack(xs, axis=1), *history)  # (seeds, chunks, ...)
+    return runner, stacked
