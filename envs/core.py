@@ -201,9 +201,20 @@ class GoalEnv:
         action = jnp.clip(jnp.where(nan, 0.0, action), space.low, space.high)
         return action.astype(jnp.float32), jnp.any(nan).astype(jnp.float32)
 
-    def _finish(self, sim: Any, steps: Array, invalid: Array, extra_info: Optional[dict] = None) -> State:
-        """Build a State from ``sim``: obs, reward, success, done and time limit."""
-        obs = self._observation(sim)
+    def _step_observation(self, prev_obs: Dict[str, Array], sim: Any) -> Dict[str, Array]:
+        """The observation after a step from a state whose observation was ``prev_obs``.
+
+        Default: rebuilt from ``sim``.  An env whose observation has a large part that
+        a step cannot change (GridWorld's map image) overrides this to carry that part
+        over instead of rebuilding it: the result must equal ``_observation(sim)``.
+        """
+        del prev_obs
+        return self._observation(sim)
+
+    def _finish(self, sim: Any, steps: Array, invalid: Array, extra_info: Optional[dict] = None,
+                obs: Optional[Dict[str, Array]] = None) -> State:
+        """Build a State from ``sim``: obs (unless given), reward, success, done and time limit."""
+        obs = self._observation(sim) if obs is None else obs
         success = self.is_success(obs["achieved_goal"], obs["desired_goal"])
         reward = self.compute_reward(obs["achieved_goal"], obs["desired_goal"])
         time_up = (steps >= self.spec.episode_length).astype(jnp.float32)
@@ -229,7 +240,7 @@ class GoalEnv:
             sim = jax.tree.map(lambda new, old: jnp.where(invalid > 0, old, new), moved, state.sim)
         else:
             sim = self._transition(state.sim, action)
-        return self._finish(sim, state.info["steps"] + 1.0, invalid)
+        return self._finish(sim, state.info["steps"] + 1.0, invalid, obs=self._step_observation(state.obs, sim))
 
     def observe(self, sim: Any, goal: Optional[Array] = None) -> Dict[str, Array]:
         """The observation dict of ``sim`` (relabelled to ``goal`` if given).

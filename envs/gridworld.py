@@ -188,6 +188,11 @@ class GridWorld(GoalEnv):
             "desired_goal": sim.goal,
         }
 
+    def _step_observation(self, prev_obs, sim: GridWorldSim) -> Dict[str, jax.Array]:
+        # A step moves only the agent: the map image (obstacles, goal) is carried over, not
+        # rebuilt.  Rebuilding it was half the cost of a step (benchmarks/README.md).
+        return {**self._observation(sim), "observation": prev_obs["observation"]}
+
     # --- goals ------------------------------------------------------------
     def achieved_goal(self, state: State) -> jax.Array:
         return state.sim.position

@@ -47,14 +47,18 @@ def conv3x3(x: jax.Array, w: jax.Array, impl: str = "lax") -> jax.Array:
     ``impl="lax"`` calls the library convolution; ``impl="shift"`` writes it as nine
     shifted products, which XLA fuses with the surrounding elementwise work into one
     kernel (VIN's convolutions have 1-3 input channels, so a library call per
-    convolution is mostly launch overhead on a GPU).  Both compute the same function.
+    convolution is mostly launch overhead on a GPU); ``impl="im2col"`` stacks the nine
+    shifted windows as channels and does one matmul.  All compute the same function.
     """
     if impl == "lax":
         return jax.lax.conv_general_dilated(x, w, (1, 1), "SAME", dimension_numbers=("NHWC", "HWIO", "NHWC"))
-    if impl != "shift":
-        raise ValueError(f"conv impl must be 'lax' or 'shift', got {impl!r}")
+    if impl not in ("shift", "im2col"):
+        raise ValueError(f"conv impl must be 'lax', 'shift' or 'im2col', got {impl!r}")
     h, wd = x.shape[1], x.shape[2]
     padded = jnp.pad(x, ((0, 0), (1, 1), (1, 1), (0, 0)))
+    if impl == "im2col":
+        patches = jnp.concatenate([padded[:, dr:dr + h, dc:dc + wd] for dr in range(3) for dc in range(3)], axis=-1)
+        return patches @ w.reshape(-1, w.shape[-1])
     out = 0.0
     for dr in range(3):
         for dc in range(3):
@@ -77,7 +81,7 @@ class VIN(nn.Module):
     l_h: int = 150
     l_q: int = 10
     iterations: int = 20
-    conv: str = "auto"  # "lax", "shift", or "auto": shift on GPU, lax elsewhere (see conv3x3)
+    conv: str = "auto"  # "lax", "shift", "im2col", or "auto": shift on GPU, lax elsewhere (see conv3x3)
 
     @nn.compact
     def __call__(self, obs: Obs) -> jax.Array:

@@ -110,8 +110,12 @@ def test_vin_conv_implementations_agree():
 
     env = envs.make("GridWorld", size=8)
     ev = env.evaluation_set(4)
-    lax_net, shift_net = VIN(conv="lax"), VIN(conv="shift")
+    lax_net = VIN(conv="lax")
     params = lax_net.init(jax.random.key(0), ev.obs)
     params = jax.tree.map(lambda p: p * 20, params)  # non-trivial magnitudes
-    a, b = lax_net.apply(params, ev.obs), shift_net.apply(params, ev.obs)
-    np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4 * float(jnp.max(jnp.abs(a))))
+    a = lax_net.apply(params, ev.obs)
+    grad = lambda net: jax.grad(lambda p: jnp.sum(net.apply(p, ev.obs) ** 2))(params)
+    for impl in ("shift", "im2col"):
+        b = VIN(conv=impl).apply(params, ev.obs)
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4 * float(jnp.max(jnp.abs(a))))
+        chex.assert_trees_all_close(grad(VIN(conv=impl)), grad(lax_net), rtol=2e-3, atol=1e-6)

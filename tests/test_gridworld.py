@@ -284,3 +284,19 @@ def test_evaluation_set_is_fixed_and_unseen():
     reset = _env(16)[1]
     train = {o.tobytes() for j in range(4) for o in np.asarray(reset(_keys(j, B)).sim.obstacles)}
     assert not eval_maps & train
+
+
+def test_carried_observation_image_stays_consistent_after_relabel_and_restore():
+    """``step`` carries the map image over instead of rebuilding it (a speed choice): after
+    ``with_goal``, ``restore`` and invalid actions it must still equal a fresh ``observe``."""
+    env, reset, step, with_goal = _env(16)
+    s = reset(_keys(5, B))
+    goals = jnp.asarray(np.random.default_rng(5).integers(1, 15, (B, 2)).astype(np.int32))
+    s = with_goal(s, goals)
+    actions = jnp.asarray(np.random.default_rng(6).integers(-2, 10, (12, B)).astype(np.int32))
+    for t in range(12):
+        s = step(s, actions[t])
+        if t == 5:
+            s = jax.vmap(env.restore)(s.sim, goals[::-1])
+        fresh = jax.vmap(env.observe)(s.sim)
+        chex.assert_trees_all_equal(s.obs, fresh)
