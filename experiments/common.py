@@ -1,9 +1,12 @@
-"""What every discrete-task experiment shares: run a set of methods over seeds, summarise, plot.
+"""What every experiment shares: run a set of methods over seeds, summarise, plot, tabulate.
 
 An experiment script defines its config dataclass (typed CLI via
-:mod:`hid_jax.cli`), its methods (name -> ``DiscreteConfig`` overrides) and its
-figures (title -> method names); :func:`run_methods` trains each method with all
-seeds in parallel and returns per-method results in the ``summary.json`` schema.
+:mod:`hid_jax.cli`), its methods (name -> trainer config) and its figures
+(title -> method names); :func:`run_methods` trains each method with all seeds in
+parallel and returns per-method results in the ``summary.json`` schema.  The
+trainer comes from a per-method factory (default: :func:`hid_jax.discrete.make_train`),
+so the discrete scripts, the DDPG-family and the PPO-family Fetch scripts share
+this code; every trainer's ``chunk`` returns ``{"train": {...}, "eval_success"}``.
 """
 
 from __future__ import annotations
@@ -59,11 +62,27 @@ def select_methods(requested: str, methods: Mapping[str, Any], figures: Mapping[
     return names
 
 
-def run_methods(env, method_configs: Mapping[str, DiscreteConfig], seeds: int, seed: int,
+def discrete_status(name: str, config: Any, i: int, metrics: Dict[str, Any]) -> str:
+    """The progress line of a discrete-task chunk: episodes so far, greedy success, return, K."""
+    success = float(jnp.mean(metrics["eval_success"]))
+    ret = float(jnp.mean(metrics["train"]["episode_return"]))
+    k = float(jnp.mean(metrics["train"]["k"][:, -1]))
+    episodes = (i + 1) * config.eval_every * config.num_envs
+    return f"ep {episodes}  eval success {success:.2f}  return {ret:.2f}  K {k:.0f}"
+
+
+def run_methods(env, method_configs: Mapping[str, Any], seeds: int, seed: int,
                 eval_states=None, eval_budget=None, eval_steps=None, parallel: int = 1,
-                run_dir: Optional[Path] = None) -> Dict[str, Dict[str, Any]]:
+                run_dir: Optional[Path] = None,
+                make_trainer: Optional[Callable[[str, Any], Any]] = None,
+                status: Callable[[str, Any, int, Dict[str, Any]], str] = discrete_status,
+                env_steps_per_iteration: Optional[Callable[[Any], int]] = None) -> Dict[str, Dict[str, Any]]:
     """Train every method (all seeds in parallel under ``vmap``) with a live progress display.
 
+    ``make_trainer(name, config)`` builds a method's trainer (default: the discrete
+    trainer with ``eval_states`` / ``eval_budget`` / ``eval_steps``); ``status(name,
+    config, chunk_index, metrics)`` is its progress line after each chunk;
+    ``env_steps_per_iteration(config)`` goes to :func:`summarise`.
     ``parallel > 1`` trains that many methods at once from host threads: one small
     method leaves a GPU mostly idle between kernel launches, and JAX releases the
     GIL while compiling and running, so several methods share the device well.
@@ -73,26 +92,24 @@ def run_methods(env, method_configs: Mapping[str, DiscreteConfig], seeds: int, s
     """
     from concurrent.futures import ThreadPoolExecutor
 
+    if make_trainer is None:
+        make_trainer = lambda name, config: make_train(env, config, eval_states, eval_budget, eval_steps)
     total_chunks = sum(c.num_iterations // c.eval_every for c in method_configs.values())
     keys = jax.random.split(jax.random.key(seed), seeds)
     with runs.Progress(total_chunks, "starting") as progress:
 
         def train_one(item):
             name, config = item
-            trainer = make_train(env, config, eval_states, eval_budget, eval_steps)
+            trainer = make_trainer(name, config)
             start = time.time()
 
             def on_chunk(i, metrics):
-                success = float(jnp.mean(metrics["eval_success"]))
-                ret = float(jnp.mean(metrics["train"]["episode_return"]))
-                k = float(jnp.mean(metrics["train"]["k"][:, -1]))
-                episodes = (i + 1) * config.eval_every * config.num_envs
-                progress.advance(f"ep {episodes}  eval success {success:.2f}  return {ret:.2f}  K {k:.0f}",
-                                 description=name)
+                progress.advance(status(name, config, i, metrics), description=name)
 
             _, metrics = run(trainer, keys, on_chunk)
             jax.block_until_ready(metrics)
-            result = summarise(env, config, metrics, time.time() - start, seeds)
+            per_iteration = None if env_steps_per_iteration is None else env_steps_per_iteration(config)
+            result = summarise(env, config, metrics, time.time() - start, seeds, per_iteration)
             if run_dir is not None:
                 (run_dir / "methods").mkdir(exist_ok=True)
                 runs.write_json(run_dir / "methods" / (name.replace(" ", "_").replace("/", "_") + ".json"), result)
@@ -107,38 +124,53 @@ def run_methods(env, method_configs: Mapping[str, DiscreteConfig], seeds: int, s
     return dict(done)
 
 
-def summarise(env, config: DiscreteConfig, metrics: Dict[str, Any], wall_clock_s: float, seeds: int) -> Dict[str, Any]:
-    """Summary numbers and curves of one method from ``run``'s stacked metrics."""
-    train = jax.tree.map(np.asarray, metrics["train"])  # (seeds, chunks, eval_every, ...)
+def summarise(env, config: Any, metrics: Dict[str, Any], wall_clock_s: float, seeds: int,
+              env_steps_per_iteration: Optional[int] = None) -> Dict[str, Any]:
+    """Summary numbers and curves of one method from ``run``'s stacked metrics.
+
+    Iterations and chunks are read off the metric shapes; an iteration collects
+    ``config.num_envs`` episodes and ``env_steps_per_iteration`` env steps (default
+    ``num_envs * episode_length``, whole episodes).
+    """
+    train = jax.tree.map(np.asarray, metrics["train"])  # (seeds, chunks, iterations per chunk, ...)
+    per_chunk = next(iter(train.values())).shape[2]
     flat = {k: v.reshape(v.shape[0], -1, *v.shape[3:]) for k, v in train.items()}  # (seeds, iterations, ...)
+    iterations = next(iter(flat.values())).shape[1]
     eval_success = np.asarray(metrics["eval_success"])  # (seeds, chunks)
     episodes_per_iteration = config.num_envs
-    eval_x = (np.arange(eval_success.shape[1]) + 1) * config.eval_every * episodes_per_iteration
+    if env_steps_per_iteration is None:
+        env_steps_per_iteration = config.num_envs * env.spec.episode_length
+    chunk_ends = (np.arange(eval_success.shape[1]) + 1) * per_chunk
     final = eval_success[:, -1]
-    env_steps = int(config.num_iterations * config.num_envs * env.spec.episode_length)
+    env_steps = int(iterations * env_steps_per_iteration)
     out: Dict[str, Any] = {
         "success_mean": float(final.mean()),
         "success_std": float(final.std()),
         "seeds": seeds,
         "env_steps": env_steps,
-        "episodes": int(config.num_iterations * config.num_envs),
+        "episodes": int(iterations * episodes_per_iteration),
         "wall_clock_s": wall_clock_s,
         "env_steps_per_s": env_steps * seeds / max(wall_clock_s, 1e-9),
-        "final_k_mean": float(flat["k"][:, -1].mean()),
         "config": runs.to_jsonable(config),
         "curves": {
-            "episodes": eval_x.tolist(),
+            "episodes": (chunk_ends * episodes_per_iteration).tolist(),
+            "env_steps": (chunk_ends * env_steps_per_iteration).tolist(),
             "eval_success_per_seed": eval_success.tolist(),
             "train_return_per_seed": flat["episode_return"].tolist(),
             "train_success_per_seed": flat["episode_success"].tolist(),
-            "k_per_seed": flat["k"].tolist(),
         },
     }
-    # Training return over the last 100 episodes (the bit-flip figure's metric).
+    if "k" in flat:
+        out["final_k_mean"] = float(flat["k"][:, -1].mean())
+        out["curves"]["k_per_seed"] = flat["k"].tolist()
+    # Training return / success over the last 100 episodes (the bit-flip figure's metric).
     last_iters = max(1, int(np.ceil(100 / episodes_per_iteration)))
     last = flat["episode_return"][:, -last_iters:].mean(axis=1)
     out["return_last100_mean"] = float(last.mean())
     out["return_last100_std"] = float(last.std())
+    last = flat["episode_success"][:, -last_iters:].mean(axis=1)
+    out["train_success_last100_mean"] = float(last.mean())
+    out["train_success_last100_std"] = float(last.std())
     for name in ("test_accuracy", "test_recall", "test_considered"):
         if name in flat:
             out["curves"][name + "_per_seed"] = flat[name].tolist()
@@ -168,11 +200,14 @@ def smooth(per_seed, window: int) -> np.ndarray:
 
 
 def write_outputs(run_dir: Path, experiment: str, config: Any, results: Dict[str, Dict[str, Any]],
-                  wall_clock_s: float, figures: Mapping[str, Dict[str, Any]]) -> Dict[str, Any]:
+                  wall_clock_s: float, figures: Mapping[str, Dict[str, Any]],
+                  extra: Optional[Mapping[str, Any]] = None) -> Dict[str, Any]:
     """summary.json (schema in :mod:`hid_jax.runs`), curves.json and one PNG per figure.
 
     ``figures``: title -> {"file", "methods", "metric" ("eval_success" | "train_return" |
-    "test_accuracy" | "test_recall"), "reference" (method -> paper value), "smooth"}.
+    "train_success" | "test_accuracy" | "test_recall"), "reference" (method -> paper value),
+    "smooth", "x" ("episodes", the default, or "env_steps")}.  ``extra`` goes into
+    summary.json beside the schema's keys.
     """
     methods = {name: {k: v for k, v in r.items() if k != "curves"} for name, r in results.items()}
     curves_out: Dict[str, Any] = {}
@@ -180,26 +215,36 @@ def write_outputs(run_dir: Path, experiment: str, config: Any, results: Dict[str
         chosen = [m for m in fig["methods"] if m in results]
         if not chosen:
             continue
+        x_axis = fig.get("x", "episodes")
         lines = {}
         for m in chosen:
             r = results[m]["curves"]
             metric = fig["metric"]
             if metric == "eval_success":
-                lines[m] = curve(r["episodes"], r["eval_success_per_seed"])
+                lines[m] = curve(r[x_axis], r["eval_success_per_seed"])
             else:
-                key = {"train_return": "train_return_per_seed", "test_accuracy": "test_accuracy_per_seed",
-                       "test_recall": "test_recall_per_seed"}[metric]
+                key = {"train_return": "train_return_per_seed", "train_success": "train_success_per_seed",
+                       "test_accuracy": "test_accuracy_per_seed", "test_recall": "test_recall_per_seed"}[metric]
                 if key not in r:
                     continue
                 per_seed = smooth(r[key], fig.get("smooth", 1))
-                episodes_per_iteration = results[m]["episodes"] / per_seed.shape[1]
-                x = ((np.arange(per_seed.shape[1]) + 1) * episodes_per_iteration).tolist()
+                per_iteration = results[m][x_axis] / per_seed.shape[1]
+                x = ((np.arange(per_seed.shape[1]) + 1) * per_iteration).tolist()
                 lines[m] = curve(x, per_seed)
         if not lines:
             continue
         curves_out[title] = lines
         ylabel = {"eval_success": "success rate", "train_return": "episode return",
-                  "test_accuracy": "TEST accuracy", "test_recall": "TEST recall"}[fig["metric"]]
-        runs.plot_curves(run_dir / fig["file"], title, "episodes", ylabel, lines, fig.get("reference"))
+                  "train_success": "training success rate", "test_accuracy": "TEST accuracy",
+                  "test_recall": "TEST recall"}[fig["metric"]]
+        xlabel = {"episodes": "episodes", "env_steps": "env steps per seed"}[x_axis]
+        runs.plot_curves(run_dir / fig["file"], title, xlabel, ylabel, lines, fig.get("reference"))
     runs.write_json(run_dir / "curves.json", curves_out)
-    return runs.write_summary(run_dir, experiment, config, methods, wall_clock_s)
+    return runs.write_summary(run_dir, experiment, config, methods, wall_clock_s, extra)
+
+
+def markdown_table(rows: Sequence[Mapping[str, Any]], columns: Sequence[str]) -> str:
+    """A GitHub markdown table of ``rows`` (dicts) with ``columns`` as the header, in order."""
+    lines = ["| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
+    lines += ["| " + " | ".join(str(r.get(c, "")) for c in columns) + " |" for r in rows]
+    return "\n".join(lines) + "\n"

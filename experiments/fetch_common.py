@@ -1,0 +1,392 @@
+"""What the four Fetch experiments share: the method tables, the options, the run, the table.
+
+Each ``experiments/fetch_<task>.py`` names its task, methods, figures and presets and
+calls :func:`main`.  A method is a :class:`Method`: the trainer family that trains it
+(``"ddpg"``: :mod:`hid_jax.continuous`, DDPG / DDPG+HER / PCHID / PEHID; ``"ppo"``:
+:mod:`hid_jax.ppo`) and the overrides of that family's config.  Every family's
+``chunk`` returns the same metrics, so :func:`experiments.common.run_methods` trains
+and summarises all of them alike.
+
+Budget.  ``--steps`` is the env steps per seed; an iteration collects ``--num-envs``
+whole episodes of 50 steps, so ``num_iterations = steps / (num_envs * 50)`` (which must
+be a whole multiple of ``--eval-every``).  Defaults: ``--preset quick`` on a CPU-only
+JAX backend (a few envs, a budget of minutes), ``--preset paper`` on a GPU.
+
+CPU.  XLA's CPU compiler takes tens of minutes on a *vmapped* MJX step (envs/fetch/README.md,
+"CPU notes") while the unbatched step compiles in under a minute.  ``--batching
+sequential`` (the default on a CPU backend) therefore runs a batch of env steps or
+observations as a ``lax.map`` over unbatched ones (:func:`sequential_physics`):
+the same results, one compiled physics body.  On a GPU the batch is vmapped.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import importlib
+import os
+import sys
+import time
+from typing import Any, Callable, Dict, Mapping, Optional, Sequence, Tuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from experiments import common
+from hid_jax import runs
+from hid_jax.cli import field, parse_config
+
+EPISODE_LENGTH = 50  # every Fetch task (gymnasium-robotics' max_episode_steps)
+PAPER_STEPS = 1_250_000  # Table 1's budget: 13 epochs of Plappert et al. (2018)
+BATCHING_CHOICES = ("auto", "vmap", "sequential")
+
+
+# --------------------------------------------------------------------------- methods
+@dataclasses.dataclass(frozen=True)
+class Method:
+    """A trainer family and the overrides of its config (fields of that family's config class)."""
+
+    family: str  # "ddpg" (hid_jax.continuous) or "ppo" (hid_jax.ppo)
+    overrides: Mapping[str, Any] = dataclasses.field(default_factory=dict)
+    note: str = ""
+
+
+@dataclasses.dataclass(frozen=True)
+class Family:
+    module: str  # provides make_train(env, config) and the config class
+    config_class: str
+
+
+FAMILIES = {"ddpg": Family("hid_jax.continuous", "ContinuousConfig"), "ppo": Family("hid_jax.ppo", "PPOConfig")}
+
+
+def family_module(family: str):
+    """The family's module, or None where it is not in this checkout (PPO before hid_jax/ppo.py)."""
+    try:
+        return importlib.import_module(FAMILIES[family].module)
+    except ImportError:
+        return None
+
+
+HER = dict(her_prob=0.8)
+PEHID = dict(hid="pehid", test="interaction", k_max=3)
+PCHID = dict(hid="pchid", test="interaction", k_max=5)
+
+# Paper Table 1 (FetchPush / FetchSlide / FetchPickAndPlace, success after 1.25M env steps).
+# "PEHID" is PEHID combined with DDPG+HER by joint training (one actor, DDPG actor loss +
+# hid_weight * HID MSE): the paper's Fig. 5 finds joint training best and tuning-free.
+TABLE1_METHODS: Dict[str, Method] = {
+    "DDPG": Method("ddpg"),
+    "DDPG+HER": Method("ddpg", HER),
+    "PPO": Method("ppo"),
+    "PEHID": Method("ddpg", dict(HER, combine="joint", **PEHID), "PEHID (Interaction TEST) + DDPG+HER, joint"),
+    "PEHID alone": Method("ddpg", dict(rl="none", **PEHID), "the HID policy acting alone, DDPG's exploration"),
+}
+TABLE1 = ["DDPG", "DDPG+HER", "PPO", "PEHID"]
+TABLE1_PAPER = {
+    "FetchPush": {"PPO": 0.00, "DDPG": 0.08, "DDPG+HER": 1.00, "PEHID": 0.95},
+    "FetchSlide": {"PPO": 0.00, "DDPG": 0.03, "DDPG+HER": 0.30, "PEHID": 0.38},
+    "FetchPickAndPlace": {"PPO": 0.00, "DDPG": 0.05, "DDPG+HER": 0.60, "PEHID": 0.75},
+}
+
+# Paper Fig. 4 and Fig. 5c (FetchReach, PPO-based; training success / reward per episode).
+REACH_METHODS: Dict[str, Method] = {
+    "PPO": Method("ppo"),
+    "PPO r10": Method("ppo", dict(success_reward=10.0), "PPO sees 10 instead of 0 at success"),
+    "PPO+HER": Method("ppo", HER, "the paper's 'HER': PPO with whole episodes relabelled"),
+    "PCHID": Method("ppo", dict(rl="none", **PCHID), "PCHID alone (Fig. 5c 'Only PCHID'), PPO's budget"),
+    "PCHID+PPO": Method("ppo", dict(combine="joint", **PCHID), "joint training (Fig. 5c 'Joint Train')"),
+    "PCHID+HER": Method("ppo", dict(HER, combine="joint", **PCHID), "PCHID + PPO-based HER, joint"),
+    "PCHID+PPO average": Method("ppo", dict(combine="average", hid_weight=0.5, **PCHID),
+                                "Fig. 5c 'Average Output', w = 0.5"),
+    # Beyond the paper: the off-policy family on Reach.
+    "DDPG+HER": Method("ddpg", HER),
+    "PCHID (DDPG noise)": Method("ddpg", dict(rl="none", **PCHID), "PCHID alone with DDPG's exploration"),
+}
+REACH_FIG4 = ["PPO", "PPO r10", "PPO+HER", "PCHID", "PCHID+PPO", "PCHID+HER"]
+REACH_FIG5C = ["PCHID+PPO", "PCHID+PPO average", "PCHID"]
+REACH_PAPER = {"PCHID": ">= 0.97 training success by episode 200 (0.83 at 100)",
+               "PCHID+HER": "1.00 training success by episode ~216", "PPO": "stays ~0.14", "PPO+HER": "stays ~0.14"}
+
+
+def available(methods: Mapping[str, Method]) -> Dict[str, Method]:
+    return {n: m for n, m in methods.items() if family_module(m.family) is not None}
+
+
+# --------------------------------------------------------------------------- options
+@dataclasses.dataclass(frozen=True)
+class FetchExperiment(common.ExperimentConfig):
+    """Options of every Fetch experiment (defaults: the paper preset)."""
+
+    out: str = field("runs/fetch", "run folder (summary.json, curves.json, results.md, PNG plots)")
+    seeds: int = field(3, "seeds, trained in parallel under vmap")
+    methods: str = field("all", "comma-separated method names or figure keys")
+    parallel_methods: int = field(4, "methods trained at once (host threads); >1 helps on a GPU")
+    steps: int = field(PAPER_STEPS, "env steps per seed and method (a multiple of --num-envs x 50)")
+    num_envs: int = field(40, "episodes collected in parallel per iteration and seed")
+    eval_every: int = field(25, "iterations between evaluations (one progress update each)")
+    eval_episodes: int = field(200, "fixed evaluation episodes (deterministic policy; >= 100)")
+    updates_per_iteration: int = field(40, "DDPG gradient steps per iteration (baselines: 40 per cycle)")
+    batch_size: int = field(4864, "DDPG batch (baselines: 256 per worker x 19 workers, gradients averaged)")
+    hidden: Tuple[int, ...] = field((256, 256, 256), "DDPG actor / critic / HID hidden layers")
+    replay_transitions: int = field(0, "DDPG replay capacity in transitions; 0 = every step of the run")
+    hid_batch_size: int = field(256, "HID batch per gradient step")
+    hid_buffer_size: int = field(200_000, "HID buffer (PEHID: merged; PCHID: per k)")
+    k_max: int = field(3, "largest k of the k-step HID pairs (PEHID: fixed; PCHID: the cap of K)")
+    hid_weight: float = field(1.0, "weight of the HID loss in the joint methods")
+    batching: str = field("auto", "how a batch of envs is stepped: vmap, sequential (lax.map; fast to compile "
+                                  "on a CPU) or auto (sequential on a CPU backend, vmap elsewhere)")
+    compile_cache: str = field("~/.cache/hid-jax/xla", "persistent XLA compilation cache ('' = off): a rerun "
+                                                         "skips the minutes of compiling")
+
+    @property
+    def iterations(self) -> int:
+        return self.steps // (self.num_envs * EPISODE_LENGTH)
+
+    def validate(self) -> None:
+        super().validate()
+        for name in ("steps", "num_envs", "eval_every", "updates_per_iteration", "batch_size", "hid_batch_size",
+                     "hid_buffer_size", "k_max"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
+        if self.eval_episodes < 100:
+            raise ValueError(f"--eval-episodes must be >= 100 (Plappert et al.), got {self.eval_episodes}")
+        if self.hid_weight < 0:
+            raise ValueError(f"--hid-weight must be >= 0, got {self.hid_weight}")
+        if self.replay_transitions < 0:
+            raise ValueError(f"--replay-transitions must be >= 0, got {self.replay_transitions}")
+        if not self.hidden or any(w < 1 for w in self.hidden):
+            raise ValueError(f"--hidden must be positive widths, got {self.hidden}")
+        if self.batching not in BATCHING_CHOICES:
+            raise ValueError(f"--batching must be one of {list(BATCHING_CHOICES)}, got {self.batching!r}")
+        per_iteration = self.num_envs * EPISODE_LENGTH
+        if self.steps % per_iteration:
+            raise ValueError(f"--steps ({self.steps}) must be a multiple of --num-envs x {EPISODE_LENGTH} "
+                             f"= {per_iteration} (an iteration collects --num-envs whole episodes)")
+        if self.iterations < self.eval_every:
+            raise ValueError(f"--steps ({self.steps}) is too small: {self.iterations} iterations of {per_iteration} "
+                             f"steps, fewer than --eval-every ({self.eval_every})")
+        if self.iterations % self.eval_every:
+            raise ValueError(f"--eval-every ({self.eval_every}) must divide the {self.iterations} iterations "
+                             f"(--steps / (--num-envs x {EPISODE_LENGTH}))")
+
+
+# --------------------------------------------------------------------------- configs
+def method_config(method: Method, exp: FetchExperiment) -> Any:
+    """The family config of ``method`` under the experiment's budget and options."""
+    module = family_module(method.family)
+    if module is None:
+        raise ValueError(f"--methods: {method.family!r} methods need {FAMILIES[method.family].module} "
+                         f"(not in this checkout)")
+    cls = getattr(module, FAMILIES[method.family].config_class)
+    values: Dict[str, Any] = dict(num_envs=exp.num_envs, num_iterations=exp.iterations, eval_every=exp.eval_every,
+                                  eval_episodes=exp.eval_episodes, hid_batch_size=exp.hid_batch_size,
+                                  hid_buffer_size=exp.hid_buffer_size)
+    if method.family == "ddpg":
+        values.update(updates_per_iteration=exp.updates_per_iteration, batch_size=exp.batch_size, hidden=exp.hidden,
+                      replay_transitions=exp.replay_transitions or exp.steps)
+    values.update(method.overrides)
+    if values.get("hid", "none") != "none":
+        values["k_max"] = exp.k_max
+        if values.get("rl") != "none" and values.get("combine", "joint") == "joint":
+            values["hid_weight"] = exp.hid_weight
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(values) - names)
+    if unknown:
+        raise ValueError(f"{cls.__name__} has no field(s) {unknown} (method table of experiments/fetch_common.py)")
+    config = cls(**values)
+    config.validate()
+    return config
+
+
+def select(exp: FetchExperiment, methods: Mapping[str, Method], figures: Mapping[str, Sequence[str]]) -> list:
+    """``--methods`` resolved; 'all' and figure keys skip families missing here, named methods fail."""
+    names = common.select_methods(exp.methods, methods, figures)
+    explicit = {p.strip() for p in exp.methods.split(",")} & set(methods)
+    missing = [n for n in names if family_module(methods[n].family) is None]
+    for n in missing:
+        if n in explicit:
+            raise ValueError(f"--methods: {n!r} needs {FAMILIES[methods[n].family].module}, not in this checkout")
+    names = [n for n in names if n not in missing]
+    if not names:
+        raise ValueError("--methods selects no method that this checkout can train")
+    return names
+
+
+# --------------------------------------------------------------------------- the env
+def sequential_batching(fn: Callable) -> Callable:
+    """``fn`` whose ``vmap`` is a ``lax.map`` of the unbatched ``fn`` (nested vmaps nest maps).
+
+    Same values as vmapping ``fn``; only one unbatched body is compiled, which is what
+    keeps MJX compilation on the CPU at seconds instead of tens of minutes.
+    """
+
+    @jax.custom_batching.custom_vmap
+    def mapped(*args):
+        return fn(*args)
+
+    @mapped.def_vmap
+    def rule(axis_size, in_batched, *args):
+        full = jax.tree.map(lambda b, x: x if b else jnp.broadcast_to(x, (axis_size,) + jnp.shape(x)),
+                            list(in_batched), list(args))
+        out = jax.lax.map(lambda a: mapped(*a), tuple(full))
+        return out, jax.tree.map(lambda _: True, out)
+
+    return mapped
+
+
+def sequential_physics(env):
+    """A copy of a Fetch env whose physics (``_transition``, ``_observation``: everything
+    ``step``, ``reset``, ``observe``, ``restore`` and ``with_goal`` compute with MJX) runs
+    batches sequentially (:func:`sequential_batching`)."""
+    out = copy.copy(env)
+    for name in ("_transition", "_observation"):
+        setattr(out, name, sequential_batching(getattr(type(env), name).__get__(env)))
+    return out
+
+
+def make_env(task: str, batching: str = "auto"):
+    import envs
+
+    env = envs.make(task)
+    assert env.spec.episode_length == EPISODE_LENGTH, env.spec
+    if batching == "sequential" or (batching == "auto" and jax.default_backend() == "cpu"):
+        env = sequential_physics(env)
+    return env
+
+
+# --------------------------------------------------------------------------- running
+def status(name: str, config: Any, i: int, metrics: Dict[str, Any]) -> str:
+    """Progress line after a chunk: env steps so far, training and evaluation success (K for PCHID)."""
+    steps = (i + 1) * config.eval_every * config.num_envs * EPISODE_LENGTH
+    total = config.num_iterations * config.num_envs * EPISODE_LENGTH
+    train = float(jnp.mean(metrics["train"]["episode_success"]))
+    line = (f"{_k(steps)}/{_k(total)} steps  train success {train:.2f}  "
+            f"eval success {float(jnp.mean(metrics['eval_success'])):.2f}")
+    if getattr(config, "hid", "none") == "pchid" and "k" in metrics["train"]:
+        line += f"  K {float(jnp.mean(metrics['train']['k'][..., -1])):.0f}"
+    return line
+
+
+def _k(n: int) -> str:
+    return f"{n / 1e6:.2f}M" if n >= 1e6 else f"{n / 1e3:.1f}k"
+
+
+def presets_for_backend(presets: Mapping[str, Mapping[str, Any]], backend: str) -> Dict[str, Mapping[str, Any]]:
+    """The presets with the backend's default first: 'quick' on a CPU, 'paper' elsewhere."""
+    first = "quick" if backend == "cpu" else "paper"
+    return {first: presets[first], **{k: v for k, v in presets.items() if k != first}}
+
+
+def success_at_episode(result: Dict[str, Any], episode: int, window: int = 50) -> Optional[float]:
+    """Mean training success over the ``window`` episodes up to ``episode`` (seed mean), if trained that far."""
+    per_seed = np.asarray(result["curves"]["train_success_per_seed"], np.float64)  # (seeds, iterations)
+    per_iteration = result["episodes"] / per_seed.shape[1]
+    end = int(round(episode / per_iteration))
+    if end < 1 or end > per_seed.shape[1]:
+        return None
+    start = max(0, end - max(1, int(round(window / per_iteration))))
+    return float(per_seed[:, start:end].mean())
+
+
+def enable_compile_cache(path: str) -> None:
+    if path and not os.environ.get("JAX_COMPILATION_CACHE_DIR"):
+        jax.config.update("jax_compilation_cache_dir", os.path.expanduser(path))
+
+
+def main(task: str, experiment: str, methods: Mapping[str, Method], figure_keys: Mapping[str, Sequence[str]],
+         figures: Mapping[str, Dict[str, Any]], presets: Mapping[str, Mapping[str, Any]],
+         paper: Mapping[str, Any], argv: Optional[Sequence[str]], doc: str,
+         config_class: type = FetchExperiment) -> dict:
+    """Parse the options (exit 2 on bad ones, before compiling), train, write the run folder, print the table."""
+    backend = jax.default_backend()
+    description = (doc + f"\nDefault preset: 'quick' on a CPU-only JAX backend, 'paper' on a GPU "
+                         f"(chosen by jax.default_backend(); here: {backend}).\n")
+
+    @dataclasses.dataclass(frozen=True)
+    class Options(config_class):
+        def validate(self) -> None:
+            super().validate()
+            for name in select(self, methods, figure_keys):
+                try:
+                    method_config(methods[name], self)
+                except ValueError as err:
+                    raise ValueError(f"--methods {name}: {err}") from None
+
+    Options.__name__ = config_class.__name__
+    exp = parse_config(Options, presets_for_backend(presets, backend), argv, description=description,
+                       prog=f"python -m experiments.{experiment}")
+    enable_compile_cache(exp.compile_cache)
+    run_dir = runs.prepare_run_dir(exp.out, exp.overwrite)
+    names = select(exp, methods, figure_keys)
+    env = make_env(task, exp.batching)
+    configs = {n: method_config(methods[n], exp) for n in names}
+    print(f"{experiment}: {', '.join(names)}; {exp.seeds} seeds x {_k(exp.steps)} env steps "
+          f"({exp.iterations} iterations of {exp.num_envs} episodes) on {runs.device_description()}", flush=True)
+    if jax.default_backend() == "cpu":
+        print("compiling each method's training chunk first: minutes on a CPU, no progress meanwhile"
+              + (f"; reruns load it from {exp.compile_cache}" if exp.compile_cache else ""), flush=True)
+    start = time.time()
+    make_trainer = lambda name, config: family_module(methods[name].family).make_train(env, config)
+    results = common.run_methods(env, configs, exp.seeds, exp.seed, parallel=exp.parallel_methods, run_dir=run_dir,
+                                 make_trainer=make_trainer, status=status)
+    at_paper_budget = exp.steps == PAPER_STEPS
+    rows = []
+    for name, r in results.items():
+        ref = paper.get(name)
+        r["family"] = methods[name].family
+        if ref is not None:
+            r["paper"] = ref
+        row = {"method": name, "family": methods[name].family,
+               "success (ours)": f"{r['success_mean']:.2f} ± {r['success_std']:.2f}",
+               "paper": ("-" if ref is None else (f"{ref:.2f}" if isinstance(ref, float) else ref)),
+               "seeds": r["seeds"], "env steps": r["env_steps"], "wall-clock s": f"{r['wall_clock_s']:.0f}"}
+        for episode in (100, 200):
+            value = success_at_episode(r, episode)
+            if value is not None:
+                r[f"train_success_ep{episode}"] = value
+                row[f"train success ep {episode}"] = f"{value:.2f}"
+        rows.append(row)
+    columns = [c for c in ("method", "family", "success (ours)", "paper", "train success ep 100",
+                           "train success ep 200", "seeds", "env steps", "wall-clock s") if any(c in r for r in rows)]
+    table = common.markdown_table(rows, columns)
+    heading = (f"# {task}: success of the deterministic policy on {exp.eval_episodes} fixed episodes after "
+               f"{_k(exp.steps)} env steps per seed (mean ± std over {exp.seeds} seeds)\n\n")
+    if not at_paper_budget:
+        heading += f"The paper's values are at {_k(PAPER_STEPS)} env steps; this run used {_k(exp.steps)}.\n\n"
+    figs = {t: (f if at_paper_budget else {k: v for k, v in f.items() if k != "reference"}) for t, f in figures.items()}
+    summary = common.write_outputs(run_dir, experiment, exp, results, time.time() - start, figs,
+                                   extra={"task": task, "table": rows, "paper_env_steps": PAPER_STEPS})
+    (run_dir / "results.md").write_text(heading + table)
+    print(table, end="")
+    print(f"results in {run_dir}")
+    return summary
+
+
+def figures_for(task: str, methods: Sequence[str], reference: Mapping[str, float]) -> Dict[str, Dict[str, Any]]:
+    """The Table-1 tasks' plots: evaluation success vs env steps, training success vs env steps."""
+    return {
+        f"{task}: success vs env steps": {"file": "success_vs_steps.png", "metric": "eval_success", "x": "env_steps",
+                                          "methods": list(methods), "reference": dict(reference)},
+        f"{task}: training success": {"file": "train_success_vs_steps.png", "metric": "train_success",
+                                      "x": "env_steps", "methods": list(methods), "smooth": 5},
+    }
+
+
+def table1_main(task: str, experiment: str, argv: Optional[Sequence[str]], doc: str,
+                quick: Mapping[str, Any]) -> dict:
+    """A Table-1 task (Push, Slide, PickAndPlace): the methods, plots and presets they share."""
+    presets = {"paper": dict(out=f"runs/{experiment}", methods="table1"),
+               "quick": dict(out=f"runs/{experiment}-quick", **quick)}
+    return main(task, experiment, TABLE1_METHODS, {"table1": TABLE1}, figures_for(task, list(TABLE1_METHODS),
+                TABLE1_PAPER[task]), presets, TABLE1_PAPER[task], argv, doc)
+
+
+# The CPU-sized preset of the Table-1 tasks: 2 envs, 1 seed, 2,000 env steps, two methods trained at once.
+QUICK_TABLE1 = dict(seeds=1, methods="DDPG+HER,PEHID", parallel_methods=2, steps=2_000, num_envs=2, eval_every=10,
+                    eval_episodes=100, batch_size=256, hidden=(64, 64), hid_buffer_size=20_000)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit("run one of: python -m experiments.fetch_reach | fetch_push | fetch_slide | fetch_pick_and_place")

@@ -1,0 +1,136 @@
+"""Fetch experiments: typed CLI (--help, presets, exit code 2 naming the option before any
+compile), the method tables build valid trainer configs, sequential batching equals vmap,
+and one Fetch training run end to end on the CPU at tiny scale writing the run folder."""
+
+import dataclasses
+import json
+import os
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from experiments import fetch_common as fc
+from experiments import fetch_pick_and_place, fetch_push, fetch_reach, fetch_slide
+
+SCRIPTS = [fetch_reach, fetch_push, fetch_slide, fetch_pick_and_place]
+
+
+@pytest.mark.parametrize("script", SCRIPTS, ids=lambda s: s.__name__.split(".")[-1])
+def test_help_lists_every_option_and_the_backend_default(script, capsys):
+    with pytest.raises(SystemExit) as e:
+        script.main(["--help"])
+    assert e.value.code == 0
+    out = capsys.readouterr().out
+    for f in dataclasses.fields(fc.FetchExperiment):
+        if f.name != "preset":
+            assert "--" + f.name.replace("_", "-") in out
+    assert "quick=" in out and "Default preset: 'quick' on a CPU-only JAX backend, 'paper' on a GPU" in out
+
+
+@pytest.mark.parametrize("argv, word", [
+    (["--steps", "1234"], "--steps"),            # not a multiple of num_envs x 50
+    (["--steps", "500"], "--steps"),             # fewer iterations than eval_every
+    (["--eval-every", "7"], "--eval-every"),     # does not divide the iterations
+    (["--num-envs", "0"], "--num-envs"),
+    (["--eval-episodes", "50"], "--eval-episodes"),
+    (["--batching", "gpu"], "--batching"),
+    (["--methods", "nonsense"], "nonsense"),
+    (["--seeds", "x"], "--seeds"),
+    (["--hid-weight", "-1"], "--hid-weight"),
+])
+def test_bad_values_exit_2_naming_the_option(argv, word, capsys, tmp_path):
+    with pytest.raises(SystemExit) as e:
+        fetch_slide.main(["--preset", "quick", "--out", str(tmp_path / "run"), *argv])
+    assert e.value.code == 2
+    assert word in capsys.readouterr().err
+    assert not (tmp_path / "run").exists()  # rejected before the run folder (and any compile)
+
+
+def test_cli_exit_code_from_the_shell():
+    proc = subprocess.run([sys.executable, "-m", "experiments.fetch_push", "--steps", "1234"], capture_output=True,
+                          text=True, timeout=120, env={**os.environ, "JAX_PLATFORMS": "cpu"})
+    assert proc.returncode == 2 and "--steps" in proc.stderr
+
+
+def test_default_preset_follows_the_backend():
+    presets = {"paper": {"steps": 1}, "quick": {"steps": 2}}
+    assert list(fc.presets_for_backend(presets, "cpu")) == ["quick", "paper"]
+    assert list(fc.presets_for_backend(presets, "gpu")) == ["paper", "quick"]
+
+
+@pytest.mark.parametrize("preset", ["paper", "quick"])
+@pytest.mark.parametrize("table", [fc.TABLE1_METHODS, fc.REACH_METHODS], ids=["table1", "reach"])
+def test_every_method_builds_a_valid_config_of_its_family(table, preset):
+    values = dict(fetch_reach.PRESETS[preset]) if table is fc.REACH_METHODS else (
+        {} if preset == "paper" else dict(fc.QUICK_TABLE1))
+    exp = (fetch_reach.ReachExperiment if table is fc.REACH_METHODS else fc.FetchExperiment)(**values)
+    exp.validate()
+    for name, method in table.items():
+        if fc.family_module(method.family) is None:
+            continue
+        config = fc.method_config(method, exp)
+        assert type(config).__module__ == fc.FAMILIES[method.family].module
+        assert config.num_iterations * config.num_envs * fc.EPISODE_LENGTH == exp.steps
+        assert config.eval_every == exp.eval_every and config.eval_episodes == exp.eval_episodes
+
+
+def test_method_choices():
+    pehid = fc.method_config(fc.TABLE1_METHODS["PEHID"], fc.FetchExperiment())
+    assert (pehid.rl, pehid.her_prob, pehid.hid, pehid.test, pehid.k_max, pehid.combine) == \
+        ("ddpg", 0.8, "pehid", "interaction", 3, "joint")
+    assert fc.FetchExperiment().iterations == 625  # 1.25M / (40 x 50): baselines' ~658 cycles of 38 episodes
+    alone = fc.method_config(fc.TABLE1_METHODS["PEHID alone"], fc.FetchExperiment(k_max=5))
+    assert (alone.rl, alone.k_max, alone.her_prob) == ("none", 5, 0.0)
+    ddpg = fc.method_config(fc.TABLE1_METHODS["DDPG"], fc.FetchExperiment())
+    assert (ddpg.her_prob, ddpg.hid, ddpg.replay_transitions) == (0.0, "none", fc.PAPER_STEPS)
+    assert set(fc.TABLE1) <= set(fc.TABLE1_METHODS) and set(fc.REACH_FIG4 + fc.REACH_FIG5C) <= set(fc.REACH_METHODS)
+
+
+def test_sequential_batching_equals_vmap():
+    def f(x, tree, c):
+        return {"a": jnp.sin(x) * c + tree["y"].sum(), "b": tree["y"] * x}
+
+    g = fc.sequential_batching(f)
+    x = jnp.arange(3.0)
+    tree = {"y": jnp.arange(12.0).reshape(3, 4)}
+    c = jnp.float32(2.0)
+    want = jax.vmap(f, in_axes=(0, 0, None))(x, tree, c)
+    got = jax.jit(jax.vmap(g, in_axes=(0, 0, None)))(x, tree, c)
+    jax.tree.map(np.testing.assert_allclose, got, want)
+    # nested (seeds x envs) and unbatched calls
+    xx, tt = jnp.stack([x, x + 1]), {"y": jnp.stack([tree["y"], -tree["y"]])}
+    want = jax.vmap(jax.vmap(f, in_axes=(0, 0, None)), in_axes=(0, 0, None))(xx, tt, c)
+    got = jax.vmap(jax.vmap(g, in_axes=(0, 0, None)), in_axes=(0, 0, None))(xx, tt, c)
+    jax.tree.map(np.testing.assert_allclose, got, want)
+    jax.tree.map(np.testing.assert_allclose, g(x[0], {"y": tree["y"][0]}, c), f(x[0], {"y": tree["y"][0]}, c))
+
+
+def test_fetch_training_end_to_end_on_cpu(tmp_path):
+    """FetchReach, DDPG+HER: 2 envs x 1 iteration, 2 gradient steps, 100 evaluation episodes,
+    through the real CLI; summary.json has the schema, the table and plots are written."""
+    out = tmp_path / "run"
+    argv = ["--preset", "quick", "--methods", "DDPG+HER", "--seeds", "1", "--steps", "100", "--num-envs", "2",
+            "--eval-every", "1", "--eval-episodes", "100", "--updates-per-iteration", "2", "--batch-size", "32",
+            "--hid-batch-size", "32", "--hidden", "32", "--hid-buffer-size", "1000", "--compile-cache", "",
+            "--out", str(out)]
+    # Less LLVM optimisation: about a third off the MJX compile, which dominates this test.
+    env = {**os.environ, "JAX_PLATFORMS": "cpu", "XLA_FLAGS": "--xla_backend_optimization_level=0"}
+    proc = subprocess.run([sys.executable, "-m", "experiments.fetch_reach", *argv], capture_output=True, text=True,
+                          timeout=900, env=env)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "1/1" in proc.stdout and "train success" in proc.stdout and "eta" in proc.stdout  # progress lines
+    data = json.loads((out / "summary.json").read_text())
+    assert {"experiment", "config", "device", "jax_version", "wall_clock_s", "methods", "table"} <= set(data)
+    assert data["experiment"] == "fetch_reach" and data["config"]["steps"] == 100
+    r = data["methods"]["DDPG+HER"]
+    assert {"success_mean", "success_std", "seeds", "env_steps", "family"} <= set(r)
+    assert r["seeds"] == 1 and r["env_steps"] == 100 and r["family"] == "ddpg" and 0.0 <= r["success_mean"] <= 1.0
+    assert "| DDPG+HER | ddpg |" in (out / "results.md").read_text()
+    assert (out / "success_vs_steps.png").stat().st_size > 0
+    assert (out / "methods" / "DDPG+HER.json").exists()
+    curves = json.loads((out / "curves.json").read_text())
+    assert curves["FetchReach: success vs env steps"]["DDPG+HER"]["x"] == [100]
