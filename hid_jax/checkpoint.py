@@ -247,8 +247,8 @@ class Manager:
         leaves = jax.tree_util.tree_leaves(runner)
         keys = {i: str(jax.random.key_impl(x)) for i, x in enumerate(leaves) if _is_key(x)}
         plain = [jax.random.key_data(x) if i in keys else x for i, x in enumerate(leaves)]
-        hist = jax.tree.map(lambda *xs: np.stack(xs, axis=1), *jax.device_get(history))
-        state = {"runner": _named(jax.device_get(plain)), "history": _named(jax.tree_util.tree_leaves(hist))}
+        hist = jax.tree.map(lambda *xs: np.stack([_to_host(x) for x in xs], axis=1), *history)
+        state = {"runner": _named([_to_host(x) for x in plain]), "history": _named(jax.tree_util.tree_leaves(hist))}
         meta = {"chunk": int(step), "num_chunks": self.num_chunks, "fingerprint": self._digest,
                 "key_leaves": {str(i): impl for i, impl in keys.items()}}
         args = self._ocp.args
@@ -263,8 +263,14 @@ class Manager:
         self._manager.close()
 
     # -------------------------------------------------------------- restore
-    def restore(self, abstract_runner, abstract_metrics, step: Optional[int] = None) -> Tuple[Any, int, List[Any]]:
-        """(runner, chunks done, per-chunk metric list) from the latest (or given) checkpoint."""
+    def restore(self, abstract_runner, abstract_metrics, step: Optional[int] = None, shardings: Any = None,
+                metric_sharding: Any = None) -> Tuple[Any, int, List[Any]]:
+        """(runner, chunks done, per-chunk metric list) from the latest (or given) checkpoint.
+
+        ``shardings`` (a pytree like the runner, e.g. :func:`hid_jax.parallel.runner_shardings`)
+        and ``metric_sharding`` place the restored arrays as a fresh run places them (orbax
+        reads each shard where it lives); without them everything goes to the first device.
+        """
         step = latest_step(self.directory) if step is None else step
         where = self.directory / str(step)
         args = self._ocp.args
@@ -279,42 +285,60 @@ class Manager:
             raise CheckpointError(f"checkpoint {where} is at chunk {step}, outside 1..{self.num_chunks}")
         key_leaves = {int(i): impl for i, impl in meta.get("key_leaves", {}).items()}
 
-        device = jax.sharding.SingleDeviceSharding(jax.devices()[0])  # a device mesh would go here
+        device = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+        placed = shardings is not None
 
-        def target(x):
-            return jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=device)
+        def target(x, sharding=device):
+            return jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding)
 
         runner_leaves, treedef = jax.tree_util.tree_flatten(abstract_runner)
         if set(key_leaves) != {i for i, x in enumerate(runner_leaves) if _is_key(x)}:
             raise CheckpointError(f"checkpoint {where}: its PRNG-key leaves do not match this runner")
-        runner_target = [target(jax.eval_shape(jax.random.key_data, x) if i in key_leaves else x)
-                         for i, x in enumerate(runner_leaves)]
+        runner_shardings = (jax.tree_util.tree_leaves(shardings) if placed else [device] * len(runner_leaves))
+        if len(runner_shardings) != len(runner_leaves):
+            raise ValueError(f"restore: {len(runner_shardings)} shardings for {len(runner_leaves)} runner leaves")
+        runner_target = [target(jax.eval_shape(jax.random.key_data, x) if i in key_leaves else x, sh)
+                         for i, (x, sh) in enumerate(zip(runner_leaves, runner_shardings))]
         metric_leaves, metric_def = jax.tree_util.tree_flatten(abstract_metrics)
-        history_target = [target(jax.ShapeDtypeStruct((x.shape[0], step) + tuple(x.shape[1:]), x.dtype))
-                          for x in metric_leaves]
+        history_target = [target(jax.ShapeDtypeStruct((x.shape[0], step) + tuple(x.shape[1:]), x.dtype),
+                                 metric_sharding or device) for x in metric_leaves]
         try:
             state = self._manager.restore(step, args=args.Composite(state=args.StandardRestore(
                 {"runner": _named(runner_target), "history": _named(history_target)})))["state"]
         except Exception as err:
             raise CheckpointError(f"checkpoint {where} is unreadable or does not fit this run "
                                   f"({type(err).__name__}: {_short(str(err), 300)})") from err
-        # Placed like init's output (uncommitted device arrays), so the compiled chunk is reused as is.
-        leaves = [_like(state["runner"][name], x) for name, x in zip(_names(len(runner_leaves)), runner_target)]
+        # Placed like init's output, so the compiled chunk is reused as is.
+        leaves = [_like(state["runner"][name], x, placed) for name, x in zip(_names(len(runner_leaves)), runner_target)]
         leaves = [jax.random.wrap_key_data(x, impl=key_leaves[i]) if i in key_leaves else x
                   for i, x in enumerate(leaves)]
         runner = jax.tree_util.tree_unflatten(treedef, leaves)
-        hist = jax.tree_util.tree_unflatten(metric_def, [_like(state["history"][n], x) for n, x in
+        hist = jax.tree_util.tree_unflatten(metric_def, [_like(state["history"][n], x, placed) for n, x in
                                                          zip(_names(len(metric_leaves)), history_target)])
         history = [jax.tree.map(lambda x, j=j: x[:, j], hist) for j in range(step)]
         return runner, step, history
 
 
-def _like(x, target) -> jax.Array:
-    """A restored leaf as an uncommitted device array of the target's shape and dtype."""
-    x = np.asarray(x)
-    if x.shape != tuple(target.shape) or x.dtype != target.dtype:
+def _like(x, target, placed: bool = False) -> jax.Array:
+    """A restored leaf checked against the target's shape and dtype: with ``placed``, on the
+    target's sharding (as orbax restored it); otherwise an uncommitted device array."""
+    if not isinstance(x, jax.Array):
+        x = np.asarray(x)
+    if tuple(x.shape) != tuple(target.shape) or x.dtype != target.dtype:
         raise CheckpointError(f"a restored leaf is {x.dtype}{list(x.shape)}, expected {target.dtype}{list(target.shape)}")
-    return jax.device_put(x)
+    if not placed:
+        return jax.device_put(np.asarray(x))
+    if isinstance(x, jax.Array) and x.sharding == target.sharding:
+        return x
+    return jax.device_put(x, target.sharding)
+
+
+def _to_host(x):
+    """A saved leaf: numpy where this process sees all of it, else the global jax.Array (orbax
+    then writes each process's shards)."""
+    if isinstance(x, jax.Array) and not (x.is_fully_addressable or x.is_fully_replicated):
+        return x
+    return np.asarray(x)
 
 
 def _names(n: int) -> List[str]:

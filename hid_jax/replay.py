@@ -21,12 +21,14 @@ import jax.numpy as jnp
 from flax import struct
 
 from envs.core import GoalEnv
+from hid_jax.parallel import shard_batch
 from hid_jax.rollout import Episodes
 
 
 # --------------------------------------------------------------------------- episodes
 @struct.dataclass
 class EpisodeReplay:
+    sharded_axis = 0  # over several devices the data is split along the episode axis (hid_jax.parallel)
     data: Episodes  # leading axis: capacity (episodes)
     insert: jax.Array  # next slot to write
     size: jax.Array  # filled episodes
@@ -87,7 +89,7 @@ def episode_replay_sample(buf: EpisodeReplay, env: GoalEnv, key: jax.Array, batc
     reward = env.compute_reward(next_achieved, goal)
     success = env.is_success(next_achieved, goal)
     terminal = success if env.terminate_on_success else jnp.zeros_like(success)
-    return Transitions(
+    out = Transitions(
         obs=jax.vmap(env.observe)(sim_t, goal),
         action=buf.data.action[ep, t],
         reward=reward.astype(jnp.float32),
@@ -95,11 +97,13 @@ def episode_replay_sample(buf: EpisodeReplay, env: GoalEnv, key: jax.Array, batc
         terminal=terminal,
         goal=goal,
     )
+    return shard_batch(out, "batch_size")  # data-parallel gradient steps over several devices
 
 
 # --------------------------------------------------------------------------- flat items
 @struct.dataclass
 class ItemBuffer:
+    sharded_axis = 1  # over several devices the data is split along the item axis (hid_jax.parallel)
     data: Any  # pytree, leading axes (num_slots, capacity)
     insert: jax.Array  # (num_slots,)
     size: jax.Array  # (num_slots,)
@@ -144,4 +148,4 @@ def item_buffer_sample(buf: ItemBuffer, key: jax.Array, batch: int, active_slots
     idx = jnp.floor(jax.random.uniform(k_idx, (batch,)) * jnp.maximum(buf.size[slot], 1)).astype(jnp.int32)
     items = jax.tree.map(lambda d: d[slot, idx], buf.data)
     valid = jnp.broadcast_to(total > 0, (batch,))
-    return items, valid
+    return shard_batch((items, valid), "hid_batch_size")  # data-parallel gradient steps over several devices

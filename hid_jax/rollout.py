@@ -15,6 +15,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from envs.core import GoalEnv, State
+from hid_jax.parallel import shard_batch
 
 # (params, obs_batch, key) -> actions (B,) discrete or (B, A) continuous
 Policy = Callable[[Any, dict, jax.Array], jax.Array]
@@ -58,6 +59,7 @@ def collect_episodes(env: GoalEnv, policy: Policy, params: Any, key: jax.Array, 
     """Reset ``num_envs`` envs and roll ``policy`` for one full episode each (``lax.scan``)."""
     k_reset, k_act = jax.random.split(key)
     state = jax.vmap(env.reset)(jax.random.split(k_reset, num_envs))
+    state = shard_batch(state, "num_envs")  # the env batch over the devices (identity without a mesh)
     return rollout_from(env, policy, params, k_act, state, env.spec.episode_length)
 
 

@@ -11,8 +11,11 @@ A chunk (``trainer.chunk``: ``eval_every`` jitted iterations and an evaluation) 
 unit of work, of host interaction and of checkpointing: between chunks the host may
 report progress (``on_chunk``), save the runner pytree + chunk counter + metric history,
 and stop.  Resuming restores exactly those and continues the same loop, so a resumed run
-is bit-identical to an uninterrupted one on the same device.  Nothing runs on the host
+is bit-identical to an uninterrupted one on the same devices.  Nothing runs on the host
 inside a chunk.
+
+Every run is data parallel over a device mesh (``run(..., mesh=...)`` or ``devices=...``,
+default all devices; one device is the same program): see :mod:`hid_jax.parallel`.
 """
 
 from __future__ import annotations
@@ -20,10 +23,12 @@ from __future__ import annotations
 import contextlib
 import signal
 import threading
-from typing import Any, Callable, Dict, NamedTuple, Optional, Tuple
+from typing import Any, Callable, Dict, NamedTuple, Optional, Sequence, Tuple
 
 import jax
 import jax.numpy as jnp
+
+from hid_jax import parallel
 
 
 class Trainer(NamedTuple):
@@ -113,22 +118,45 @@ def stop_on_signals(signals=(signal.SIGINT, signal.SIGTERM)):
 
 # ------------------------------------------------------------------ the loop
 
-def _jitted(trainer: Trainer):
-    """``jit(vmap(init))`` and ``jit(vmap(chunk))``, made once per trainer: running the same
-    trainer again (a resume in the same process, another length) does not recompile."""
+def _jitted(trainer: Trainer, mesh: Optional[jax.sharding.Mesh] = None):
+    """``jit(vmap(init))`` and ``jit(vmap(chunk))`` placed on ``mesh`` (default: every device), made
+    once per trainer and mesh: running the same trainer again (a resume in the same process,
+    another length) does not recompile.
+
+    Both pin their outputs to :func:`hid_jax.parallel.runner_shardings` (buffers sharded along
+    their batch axis, the rest replicated; metrics replicated), so the runner keeps one placement
+    from ``init`` through every chunk and the checkpoint restore uses the same one.
+    """
+    mesh = parallel.make_mesh() if mesh is None else mesh
     cached = getattr(trainer.chunk, "_hid_jax_jitted", None)
-    if cached is not None and cached[0] is trainer.init:
-        return cached[1], cached[2]
-    init, chunk = jax.jit(jax.vmap(trainer.init)), jax.jit(jax.vmap(trainer.chunk))
-    try:
-        trainer.chunk._hid_jax_jitted = (trainer.init, init, chunk)
-    except AttributeError:  # e.g. a bound method: no cache
-        pass
-    return init, chunk
+    if cached is None or cached[0] is not trainer.init:
+        cached = (trainer.init, {})
+        try:
+            trainer.chunk._hid_jax_jitted = cached
+        except AttributeError:  # e.g. a bound method: no cache
+            pass
+    if mesh not in cached[1]:
+        place = lambda runner: _constrain(runner, parallel.runner_shardings(runner, mesh))
+        rep = parallel.replicated(mesh)
+
+        def init(keys):
+            return place(jax.vmap(trainer.init)(keys))
+
+        def chunk(runner):
+            runner, metrics = jax.vmap(trainer.chunk)(runner)
+            return place(runner), jax.tree.map(lambda m: jax.lax.with_sharding_constraint(m, rep), metrics)
+
+        cached[1][mesh] = (jax.jit(init), jax.jit(chunk))
+    return cached[1][mesh]
+
+
+def _constrain(tree, shardings):
+    return jax.tree.map(jax.lax.with_sharding_constraint, tree, shardings)
 
 
 def run(trainer: Trainer, keys: jax.Array, on_chunk: Optional[Callable[[int, Dict], None]] = None,
-        checkpoint: Optional[Any] = None):
+        checkpoint: Optional[Any] = None, mesh: Optional[jax.sharding.Mesh] = None,
+        devices: Optional[Sequence[Any]] = None):
     """Train all seeds (``keys``, one per seed) in parallel; returns (runner, stacked metrics).
 
     Host work happens only between jitted chunks (``on_chunk(i, metrics)`` for each new
@@ -138,30 +166,49 @@ def run(trainer: Trainer, keys: jax.Array, on_chunk: Optional[Callable[[int, Dic
     with ``resume`` it first restores the latest checkpoint (or raises CheckpointError).
     A stop request (:func:`stop_on_signals`) ends the loop after the current chunk with
     :class:`Interrupted`.  Metrics are stacked as (seeds, chunks, ...).
+
+    Devices: data parallel over ``mesh`` (a :func:`hid_jax.parallel.make_mesh`), or a mesh
+    over ``devices``; default every device (of every process after
+    :func:`hid_jax.parallel.initialize_distributed`).  Environments and buffers are split
+    along the batch axis, parameters replicated; see :mod:`hid_jax.parallel`.  Sizes that do
+    not divide over the devices raise ValueError before anything compiles.
     """
-    init, chunk = _jitted(trainer)
+    if mesh is not None and devices is not None:
+        raise ValueError("run: give mesh or devices, not both")
+    mesh = parallel.make_mesh(devices) if mesh is None else mesh
+    init, chunk = _jitted(trainer, mesh)
+    keys = jax.device_put(keys, parallel.replicated(mesh))
+    abstract = jax.eval_shape(init, keys)  # traced, not compiled: capacities checked, a refused resume costs no compile
+    with jax.set_mesh(mesh):
+        abstract_metrics = jax.eval_shape(chunk, abstract)[1]  # the batch sizes are checked here, before compiling
+    shardings = parallel.runner_shardings(abstract, mesh)
+    # init's outputs may name a replicated leaf P(None) where the chunk's say P(): equal placements,
+    # unequal jit cache keys.  One device_put gives every runner (fresh, restored) the chunk's.
+    fresh = lambda: jax.device_put(init(keys), shardings)
     manager = None
     if checkpoint is None:
-        runner, start, history = init(keys), 0, []
+        runner, start, history = fresh(), 0, []
     else:
         from hid_jax import checkpoint as ckpt_lib
 
-        abstract = jax.eval_shape(init, keys)  # traced, not compiled: a refused resume costs no compile
         manager = ckpt_lib.open_manager(checkpoint, trainer, keys, abstract)
         if checkpoint.resume:
             try:
-                runner, start, history = manager.restore(abstract, jax.eval_shape(chunk, abstract)[1])
+                runner, start, history = manager.restore(abstract, abstract_metrics, shardings=shardings,
+                                                         metric_sharding=parallel.replicated(mesh))
+                runner = jax.device_put(runner, shardings)  # as fresh() does: the same jit cache entry
             except BaseException:
                 manager.close()
                 raise
         else:
-            runner, start, history = init(keys), 0, []
+            runner, start, history = fresh(), 0, []
     try:
         if stop_requested() is not None and start < trainer.num_chunks:  # stopped before this run began
             raise Interrupted(stop_requested(), start, manager is not None and start > 0,
                               str(checkpoint.directory) if manager is not None else None)
         for i in range(start, trainer.num_chunks):
-            runner, metrics = chunk(runner)
+            with jax.set_mesh(mesh):
+                runner, metrics = chunk(runner)
             history.append(metrics)
             if on_chunk is not None:
                 on_chunk(i, metrics)

@@ -1,0 +1,183 @@
+"""Data parallelism over devices: one mesh, one set of placement rules, one hook for the trainers.
+
+    mesh = parallel.make_mesh()                         # all devices (all hosts after initialize_distributed)
+    runner, metrics = training.run(trainer, keys, mesh=mesh)     # or devices=jax.devices()[:1]
+
+Design: GSPMD through ``jax.sharding`` rather than ``shard_map``.  A 1-D mesh with the
+axis ``"batch"`` spans the devices; :func:`hid_jax.training.run` places the runner
+(:func:`runner_shardings`): network parameters, optimiser states, normalisers, PRNG keys
+and counters replicated, the data of the replay buffers sharded along their
+episode / item axis; the jitted chunk keeps those shardings in and out.  Inside the
+chunk the trainers' code is unchanged apart from :func:`shard_batch`, called at three
+generic places (the reset env batch in ``rollout.collect_episodes`` and the sampled
+batches in ``replay``), which pins a batch axis to the mesh where propagation alone
+could leave it replicated.  XLA then partitions the rollout, relabelling and TEST
+over the env axis, and the losses are means over a sharded batch, so the gradient
+is a local partial sum plus an all-reduce that XLA inserts.
+
+Why not ``shard_map`` with ``pmean``: it would make per-device code explicit
+(``batch / N`` rows per device, local buffers, local sampling), so the sampled data,
+and hence the learning result, would depend on the device count.  With GSPMD the
+program is the same on 1 or N devices -- the same random numbers (partitionable
+threefry), the same uniform sampling over the whole buffer -- and only the placement
+differs, so N devices reproduce 1 device up to the order of float sums.
+
+What XLA makes of it (checked on the compiled HLO, tests/test_multidevice.py): the
+rollout and TEST run on ``num_envs / N`` envs per device; sampling a batch from a
+buffer sharded along the sampled axis is a masked local gather on each device plus
+an all-reduce of the *batch* (never an all-gather of the buffer), after which the
+losses run on ``batch / N`` rows per device and the gradients are all-reduced; adding
+to a buffer all-gathers only the new episodes / candidate pairs.  (For a buffer barely
+larger than the batch XLA's cost model may all-gather that tiny buffer instead.)
+The evaluation rollout on its fixed start states stays replicated.
+
+The hooks act only while a mesh is set (``jax.set_mesh``, as ``run`` does while it
+traces and runs the chunk); elsewhere -- a plain ``jax.jit`` of ``trainer.chunk``,
+``trainer.init`` -- they are the identity, so one device is no separate code path.
+
+Every sharded size must divide by the device count (``num_envs``, the sampled batch
+sizes, the buffer capacities); otherwise :class:`ValueError` names both numbers,
+raised while tracing, before anything compiles.
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Any, Optional, Sequence
+
+import jax
+import numpy as np
+from jax.sharding import AxisType, Mesh, NamedSharding, PartitionSpec as P
+
+AXIS = "batch"
+
+
+# ------------------------------------------------------------------ the mesh
+
+def make_mesh(devices: Optional[Sequence[jax.Device]] = None) -> Mesh:
+    """A 1-D mesh with axis ``"batch"`` over ``devices`` (default: every device of every process)."""
+    devices = list(jax.devices() if devices is None else devices)
+    if not devices:
+        raise ValueError("make_mesh: no devices given")
+    return Mesh(np.asarray(devices, dtype=object), (AXIS,), axis_types=(AxisType.Auto,))
+
+
+def num_shards(mesh: Mesh) -> int:
+    return int(mesh.shape[AXIS])
+
+
+def replicated(mesh: Mesh) -> NamedSharding:
+    return NamedSharding(mesh, P())
+
+
+def check_divides(name: str, value: int, devices: int) -> None:
+    """Raise ValueError unless ``value`` splits evenly over ``devices``."""
+    if int(value) % int(devices):
+        raise ValueError(f"{name}={int(value)} does not divide over {int(devices)} devices; "
+                         f"pick a multiple of {int(devices)} or fewer devices")
+
+
+# ------------------------------------------------------------------ the hook inside the trainers
+
+def _active_shards() -> int:
+    mesh = jax.sharding.get_abstract_mesh()
+    if mesh.empty or AXIS not in mesh.axis_names:
+        return 1
+    return int(dict(zip(mesh.axis_names, mesh.axis_sizes))[AXIS])
+
+
+def shard_batch(tree: Any, name: str, axis: int = 0) -> Any:
+    """Pin ``axis`` of every leaf of ``tree`` to the mesh's batch axis (identity without a mesh).
+
+    ``name`` is the size being split, for the error when it does not divide (e.g. ``"num_envs"``).
+    Under ``vmap`` (the seed axis) the mapped axis stays replicated.
+    """
+    n = _active_shards()
+    leaves = jax.tree_util.tree_leaves(tree)
+    if n == 1 or not leaves:
+        return tree
+    check_divides(name, leaves[0].shape[axis], n)
+
+    def pin(x):
+        spec = P(*([None] * axis + [AXIS]))
+        return jax.lax.with_sharding_constraint(x, spec)
+
+    return jax.tree.map(pin, tree)
+
+
+# ------------------------------------------------------------------ placing a runner
+
+def runner_shardings(abstract_runner: Any, mesh: Mesh, leading_axes: int = 1) -> Any:
+    """NamedShardings for a (seed-stacked) runner: buffer data sharded, everything else replicated.
+
+    A buffer is any pytree node with a ``data`` field and a class attribute
+    ``sharded_axis`` (``replay.EpisodeReplay``: 0, the episode axis; ``replay.ItemBuffer``:
+    1, the item axis after the slot axis); ``leading_axes`` counts the axes in front
+    (1: the seed axis of ``run``).  Capacities that do not divide raise ValueError.
+    """
+    n = num_shards(mesh)
+    rep = replicated(mesh)
+    if n == 1:  # what jit's outputs carry on one device (P(None, "batch") would compare unequal)
+        return jax.tree.map(lambda _: rep, abstract_runner)
+
+    def is_buffer(x):
+        return hasattr(type(x), "sharded_axis") and hasattr(x, "data")
+
+    def place(path, node):
+        if not is_buffer(node):
+            return rep
+        axis = leading_axes + type(node).sharded_axis
+        where = jax.tree_util.keystr(path)
+
+        def leaf(x):
+            check_divides(f"the capacity of {type(node).__name__} runner{where}", x.shape[axis], n)
+            return NamedSharding(mesh, P(*([None] * axis + [AXIS])))
+
+        return node.replace(data=jax.tree.map(leaf, node.data),
+                            **{f: rep for f in _other_fields(node)})
+
+    return jax.tree_util.tree_map_with_path(place, abstract_runner, is_leaf=is_buffer)
+
+
+def _other_fields(node) -> Sequence[str]:
+    import dataclasses
+
+    return [f.name for f in dataclasses.fields(node) if f.name != "data"]
+
+
+def describe(tree: Any) -> dict:
+    """``{path: (number of distinct shards, fully replicated)}`` of a placed pytree, for tests and logs."""
+    out = {}
+    for path, x in jax.tree_util.tree_flatten_with_path(tree)[0]:
+        s = x.sharding
+        shards = len({tuple((i.start, i.stop) for i in idx) for idx in s.devices_indices_map(x.shape).values()})
+        out[jax.tree_util.keystr(path)] = (shards, bool(s.is_fully_replicated))
+    return out
+
+
+# ------------------------------------------------------------------ several hosts
+
+def initialize_distributed(coordinator_address: Optional[str] = None, num_processes: Optional[int] = None,
+                           process_id: Optional[int] = None, **kwargs) -> bool:
+    """Join a multi-host run (``jax.distributed.initialize``) when there is one; returns whether it did.
+
+    Arguments win over the environment variables ``JAX_COORDINATOR_ADDRESS`` (host:port of
+    process 0), ``JAX_NUM_PROCESSES`` and ``JAX_PROCESS_ID``.  With none of them set, and
+    no cluster that JAX detects by itself (``HID_JAX_DISTRIBUTED=auto``: SLURM, Open MPI,
+    TPU pods), this is a single-process no-op.  Call it first, before anything touches a
+    device; :func:`make_mesh` then spans the devices of every process.
+    """
+    env = os.environ
+    coordinator_address = coordinator_address or env.get("JAX_COORDINATOR_ADDRESS") or None
+    if num_processes is None and env.get("JAX_NUM_PROCESSES"):
+        num_processes = int(env["JAX_NUM_PROCESSES"])
+    if process_id is None and env.get("JAX_PROCESS_ID"):
+        process_id = int(env["JAX_PROCESS_ID"])
+    auto = env.get("HID_JAX_DISTRIBUTED", "").lower() == "auto"
+    if coordinator_address is None and num_processes is None and process_id is None and not auto:
+        return False
+    if num_processes == 1 and not auto:
+        return False  # one process: nothing to join
+    jax.distributed.initialize(coordinator_address=coordinator_address, num_processes=num_processes,
+                               process_id=process_id, **kwargs)
+    return True
