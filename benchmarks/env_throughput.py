@@ -82,6 +82,7 @@ class Config:
     preset: str
     out: Optional[str]
     seed: int = 0
+    reset_batch_sizes: Optional[List[int]] = None  # auto_reset batches (default: batch_sizes)
 
 
 # ----------------------------------------------------------------------------
@@ -249,8 +250,9 @@ def plan(cfg: Config) -> List[Dict]:
     first, then the ablations, then the NumPy baseline."""
     jobs = []
     for mode in ("step", "auto_reset"):
+        sizes = cfg.batch_sizes if mode == "step" or cfg.reset_batch_sizes is None else cfg.reset_batch_sizes
         for name in cfg.envs:
-            for b in cfg.batch_sizes:
+            for b in sizes:
                 jobs.append(dict(env=name, impl="jax", mode=mode, batch=b))
     if cfg.ablations and "GridWorld" in cfg.envs:
         b = max(cfg.batch_sizes)
@@ -321,6 +323,8 @@ def parse_args(argv: Optional[Sequence[str]] = None) -> Config:
     p.add_argument("--repeats", type=int, default=None, help="timed calls per figure (median reported)")
     p.add_argument("--budget-s", type=float, default=None,
                    help="time budget per figure: fewer repeats (>= 1) when calls are slow")
+    p.add_argument("--reset-batch-sizes", type=ints, default=None,
+                   help="JAX batch sizes of the auto_reset figures (default: --batch-sizes)")
     p.add_argument("--numpy-batch-sizes", type=ints, default=None, help="NumPy batch sizes; empty string = skip")
     p.add_argument("--numpy-steps", type=int, default=None, help="NumPy steps per timed call")
     p.add_argument("--ablations", action=argparse.BooleanOptionalAction, default=None,
@@ -339,7 +343,8 @@ def parse_args(argv: Optional[Sequence[str]] = None) -> Config:
                   reset_steps=pick(a.reset_steps, "reset_steps"), repeats=pick(a.repeats, "repeats"),
                   budget_s=pick(a.budget_s, "budget_s"), numpy_batch_sizes=pick(a.numpy_batch_sizes, "numpy_batch_sizes"),
                   numpy_steps=pick(a.numpy_steps, "numpy_steps"), ablations=pick(a.ablations, "ablations"),
-                  preset=preset, out=a.out, seed=a.seed)
+                  preset=preset, out=a.out, seed=a.seed,
+                  reset_batch_sizes=a.reset_batch_sizes)
 
 
 def main(argv: Optional[Sequence[str]] = None) -> Dict:
