@@ -102,14 +102,18 @@ def run_methods(env, method_configs: Mapping[str, Any], seeds: int, seed: int,
             name, config = item
             trainer = make_trainer(name, config)
             start = time.time()
+            chunk_times = []
 
             def on_chunk(i, metrics):
+                chunk_times.append(time.time() - start)  # after the chunk's metrics reached the host
                 progress.advance(status(name, config, i, metrics), description=name)
 
             _, metrics = run(trainer, keys, on_chunk)
             jax.block_until_ready(metrics)
             per_iteration = None if env_steps_per_iteration is None else env_steps_per_iteration(config)
             result = summarise(env, config, metrics, time.time() - start, seeds, per_iteration)
+            # Wall-clock at each evaluation (the first includes compiling): time-to-success curves.
+            result["curves"]["wall_clock_s"] = chunk_times
             if run_dir is not None:
                 (run_dir / "methods").mkdir(exist_ok=True)
                 runs.write_json(run_dir / "methods" / (name.replace(" ", "_").replace("/", "_") + ".json"), result)

@@ -290,6 +290,21 @@ def success_at_episode(result: Dict[str, Any], episode: int, window: int = 50) -
     return float(per_seed[:, start:end].mean())
 
 
+SUCCESS_TARGET = 0.9
+
+
+def first_reaching(result: Dict[str, Any], target: float) -> Optional[Dict[str, float]]:
+    """The first evaluation whose seed-mean success is >= ``target``: its env steps per seed and the
+    method's wall-clock then (compilation included), or None if none is."""
+    mean = np.asarray(result["curves"]["eval_success_per_seed"], np.float64).mean(axis=0)
+    hits = np.flatnonzero(mean >= target)
+    if not hits.size:
+        return None
+    i = int(hits[0])
+    times = result["curves"].get("wall_clock_s") or [float("nan")] * mean.size
+    return {"env_steps": int(result["curves"]["env_steps"][i]), "wall_clock_s": float(times[i])}
+
+
 def enable_compile_cache(path: str) -> None:
     if path and not os.environ.get("JAX_COMPILATION_CACHE_DIR"):
         jax.config.update("jax_compilation_cache_dir", os.path.expanduser(path))
@@ -342,6 +357,10 @@ def main(task: str, experiment: str, methods: Mapping[str, Method], figure_keys:
                "success (ours)": f"{r['success_mean']:.2f} ± {r['success_std']:.2f}",
                "paper": ("-" if ref is None else (f"{ref:.2f}" if isinstance(ref, float) else ref)),
                "seeds": r["seeds"], "env steps": r["env_steps"], "wall-clock s": f"{r['wall_clock_s']:.0f}"}
+        first = first_reaching(r, SUCCESS_TARGET)
+        r[f"first_success_{SUCCESS_TARGET}"] = first
+        row[f"first eval >= {SUCCESS_TARGET}"] = "-" if first is None else \
+            f"{_k(first['env_steps'])} steps, {first['wall_clock_s']:.0f} s"
         for episode in (100, 200):
             value = success_at_episode(r, episode)
             if value is not None:
@@ -349,7 +368,8 @@ def main(task: str, experiment: str, methods: Mapping[str, Method], figure_keys:
                 row[f"train success ep {episode}"] = f"{value:.2f}"
         rows.append(row)
     columns = [c for c in ("method", "family", "success (ours)", "paper", "train success ep 100",
-                           "train success ep 200", "seeds", "env steps", "wall-clock s") if any(c in r for r in rows)]
+                           "train success ep 200", f"first eval >= {SUCCESS_TARGET}", "seeds", "env steps",
+                           "wall-clock s") if any(c in r for r in rows)]
     table = common.markdown_table(rows, columns)
     heading = (f"# {task}: success of the deterministic policy on {exp.eval_episodes} fixed episodes after "
                f"{_k(exp.steps)} env steps per seed (mean ± std over {exp.seeds} seeds)\n\n")
@@ -383,8 +403,10 @@ def table1_main(task: str, experiment: str, argv: Optional[Sequence[str]], doc: 
                 TABLE1_PAPER[task]), presets, TABLE1_PAPER[task], argv, doc)
 
 
-# The CPU-sized preset of the Table-1 tasks: 2 envs, 1 seed, 2,000 env steps, two methods trained at once.
-QUICK_TABLE1 = dict(seeds=1, methods="DDPG+HER,PEHID", parallel_methods=2, steps=2_000, num_envs=2, eval_every=10,
+# The CPU-sized preset of the Table-1 tasks: PEHID (it runs every part of DDPG+HER too), 1 seed, 2 envs,
+# 1,000 env steps in 2 chunks.  Compiling dominates (minutes on 2 cores); each 100-episode evaluation
+# is 5,000 env steps, more than the training itself; a second method would double the compile.
+QUICK_TABLE1 = dict(seeds=1, methods="PEHID", parallel_methods=1, steps=1_000, num_envs=2, eval_every=5,
                     eval_episodes=100, batch_size=256, hidden=(64, 64), hid_buffer_size=20_000)
 
 

@@ -33,7 +33,7 @@ def test_help_lists_every_option_and_the_backend_default(script, capsys):
 
 @pytest.mark.parametrize("argv, word", [
     (["--steps", "1234"], "--steps"),            # not a multiple of num_envs x 50
-    (["--steps", "500"], "--steps"),             # fewer iterations than eval_every
+    (["--steps", "200"], "--steps"),             # fewer iterations than eval_every
     (["--eval-every", "7"], "--eval-every"),     # does not divide the iterations
     (["--num-envs", "0"], "--num-envs"),
     (["--eval-episodes", "50"], "--eval-episodes"),
@@ -134,3 +134,16 @@ def test_fetch_training_end_to_end_on_cpu(tmp_path):
     assert (out / "methods" / "DDPG+HER.json").exists()
     curves = json.loads((out / "curves.json").read_text())
     assert curves["FetchReach: success vs env steps"]["DDPG+HER"]["x"] == [100]
+
+
+def test_first_reaching_and_success_at_episode():
+    result = {"episodes": 40, "curves": {"eval_success_per_seed": [[0.1, 0.95, 1.0], [0.2, 0.85, 1.0]],
+                                         "env_steps": [500, 1000, 1500], "wall_clock_s": [60.0, 70.0, 80.0],
+                                         "train_success_per_seed": [[0, 0, 1, 1], [0, 1, 1, 1]]}}
+    assert fc.first_reaching(result, 0.9) == {"env_steps": 1500, "wall_clock_s": 80.0}
+    assert fc.first_reaching(result, 0.85) == {"env_steps": 1000, "wall_clock_s": 70.0}
+    assert fc.first_reaching(result, 1.01) is None
+    # 10 episodes per iteration: episode 20 -> the mean of iterations 0-1 over the last 50 episodes (all of them)
+    assert fc.success_at_episode(result, 20) == pytest.approx(0.25)
+    assert fc.success_at_episode(result, 40, window=20) == pytest.approx(1.0)
+    assert fc.success_at_episode(result, 200) is None
