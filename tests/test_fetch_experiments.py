@@ -117,8 +117,7 @@ def test_fetch_training_end_to_end_on_cpu(tmp_path):
             "--eval-every", "1", "--eval-episodes", "100", "--updates-per-iteration", "2", "--batch-size", "32",
             "--hid-batch-size", "32", "--hidden", "32", "--hid-buffer-size", "1000", "--compile-cache", "",
             "--out", str(out)]
-    # Less LLVM optimisation: about a third off the MJX compile, which dominates this test.
-    env = {**os.environ, "JAX_PLATFORMS": "cpu", "XLA_FLAGS": "--xla_backend_optimization_level=0"}
+    env = {**os.environ, "JAX_PLATFORMS": "cpu"}
     proc = subprocess.run([sys.executable, "-m", "experiments.fetch_reach", *argv], capture_output=True, text=True,
                           timeout=900, env=env)
     assert proc.returncode == 0, proc.stderr[-3000:]
