@@ -19,7 +19,7 @@ from typing import Dict
 
 import envs
 from experiments import common
-from hid_jax import runs
+from hid_jax import runs, training
 from hid_jax.cli import field, parse_config
 from hid_jax.discrete import DiscreteConfig
 
@@ -103,12 +103,15 @@ def method_config(name: str, exp: BitFlipExperiment) -> DiscreteConfig:
 
 def main(argv=None) -> dict:
     exp = parse_config(BitFlipExperiment, PRESETS, argv, description=__doc__, prog="python -m experiments.bitflip")
-    run_dir = runs.prepare_run_dir(exp.out, exp.overwrite)
+    run_dir = runs.prepare_run_dir(exp.out, exp.overwrite, resume=bool(exp.resume))
+    runs.save_config(run_dir, exp)
     names = common.select_methods(exp.methods, METHODS, {"fig1a": FIGURES["Fig 1a: HER + inverse dynamics"]["methods"]})
     env = envs.make("BitFlip", n_bits=exp.n_bits, episode_length=exp.steps_per_episode)
     start = time.time()
     configs = {name: method_config(name, exp) for name in names}
-    results = common.run_methods(env, configs, exp.seeds, exp.seed, parallel=exp.parallel_methods, run_dir=run_dir)
+    with runs.exit_codes(run_dir), training.stop_on_signals():
+        results = common.run_methods(env, configs, exp.seeds, exp.seed, parallel=exp.parallel_methods,
+                                     run_dir=run_dir, **exp.checkpointing())
     summary = common.write_outputs(run_dir, "bitflip", exp, results, time.time() - start, FIGURES)
     refs = FIGURES["Fig 1a: HER + inverse dynamics"]["reference"]
     print(f"{'method':16s} {'return(last100)':>18s} {'paper':>7s} {'eval success':>16s} {'wall s':>7s}")

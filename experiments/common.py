@@ -20,7 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from hid_jax import runs
+from hid_jax import checkpoint, cli, runs
 from hid_jax.cli import field
 from hid_jax.discrete import DiscreteConfig, make_train, run
 
@@ -30,7 +30,11 @@ class ExperimentConfig:
     """The options every experiment has; each script subclasses it with its own."""
 
     out: str = field("runs/experiment", "run folder (summary.json, curves.json, PNG plots)")
-    overwrite: bool = field(False, "reuse a non-empty run folder")
+    overwrite: bool = field(False, "start afresh in a non-empty run folder (deletes its checkpoints and logs)")
+    resume: str = field("", "continue the run in this folder (its config.json gives the defaults)")
+    checkpoint_every: int = field(10, "evaluations between checkpoints (also saved at the end and on SIGINT/SIGTERM)")
+    keep_checkpoints: int = field(3, "checkpoints kept per method")
+    tensorboard: bool = field(False, "also write TensorBoard scalars to RUN_DIR/tb")
     seeds: int = field(10, "seeds, trained in parallel under vmap")
     seed: int = field(0, "base PRNG seed")
     methods: str = field("all", "comma-separated method names or figure keys")
@@ -38,9 +42,13 @@ class ExperimentConfig:
     preset: str = field("paper", "set by --preset")
 
     def validate(self) -> None:
-        for name in ("seeds", "parallel_methods"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
+        cli.require_positive(self, "seeds", "parallel_methods", "checkpoint_every", "keep_checkpoints")
+        cli.require_exclusive(self, "resume", "overwrite")
+
+    def checkpointing(self) -> Dict[str, Any]:
+        """The checkpoint options of :func:`run_methods`."""
+        return dict(resume=bool(self.resume), checkpoint_every=self.checkpoint_every,
+                    keep_checkpoints=self.keep_checkpoints, tensorboard=self.tensorboard)
 
 
 def select_methods(requested: str, methods: Mapping[str, Any], figures: Mapping[str, Sequence[str]]) -> list:
@@ -76,7 +84,9 @@ def run_methods(env, method_configs: Mapping[str, Any], seeds: int, seed: int,
                 run_dir: Optional[Path] = None,
                 make_trainer: Optional[Callable[[str, Any], Any]] = None,
                 status: Callable[[str, Any, int, Dict[str, Any]], str] = discrete_status,
-                env_steps_per_iteration: Optional[Callable[[Any], int]] = None) -> Dict[str, Dict[str, Any]]:
+                env_steps_per_iteration: Optional[Callable[[Any], int]] = None,
+                resume: bool = False, checkpoint_every: int = 10, keep_checkpoints: int = 3,
+                tensorboard: bool = False, eval_fingerprint: Any = None) -> Dict[str, Dict[str, Any]]:
     """Train every method (all seeds in parallel under ``vmap``) with a live progress display.
 
     ``make_trainer(name, config)`` builds a method's trainer (default: the discrete
@@ -89,6 +99,13 @@ def run_methods(env, method_configs: Mapping[str, Any], seeds: int, seed: int,
     Results do not depend on it.  Returns, per method, summary statistics plus raw
     curves (per seed) for plotting; with ``run_dir`` each method's result is also
     written to ``run_dir/methods/NAME.json`` as soon as it finishes.
+
+    With ``run_dir``, every method checkpoints its complete training state to
+    ``run_dir/checkpoints/NAME`` every ``checkpoint_every`` chunks, at the end and on
+    SIGINT/SIGTERM (:mod:`hid_jax.training`), and logs each evaluation to
+    ``run_dir/metrics.jsonl`` / ``.csv``; ``resume`` continues every method from its
+    latest checkpoint (a method never checkpointed starts afresh), refusing one made with
+    another config, env or evaluation set (``eval_fingerprint``, default the eval states).
     """
     from concurrent.futures import ThreadPoolExecutor
 
@@ -101,19 +118,40 @@ def run_methods(env, method_configs: Mapping[str, Any], seeds: int, seed: int,
         def train_one(item):
             name, config = item
             trainer = make_trainer(name, config)
+            per_iteration = (config.num_envs * env.spec.episode_length if env_steps_per_iteration is None
+                             else env_steps_per_iteration(config))
+            spec, log, start_chunk = None, None, 0
+            if run_dir is not None:
+                ckpt_dir = runs.checkpoint_dir(run_dir, name)
+                latest = checkpoint.latest_step(ckpt_dir) if resume else None  # None: never checkpointed
+                start_chunk = latest or 0
+                fingerprint = (eval_states, eval_budget, eval_steps) if eval_fingerprint is None else eval_fingerprint
+                spec = checkpoint.Checkpointing(
+                    ckpt_dir, every=checkpoint_every, keep=keep_checkpoints, resume=latest is not None,
+                    fingerprint={"method": name, "env": checkpoint.env_fingerprint(env),
+                                 "eval": checkpoint.tree_digest(fingerprint)})
+                log = runs.MetricsLog(run_dir, name, config.eval_every * config.num_envs,
+                                      config.eval_every * per_iteration, tensorboard)
+                if resume:
+                    log.truncate(start_chunk)  # drop lines logged after the last checkpoint
+                    progress.skip(start_chunk, description=name)
             start = time.time()
-            chunk_times = []
+            chunk_times: list = []
 
             def on_chunk(i, metrics):
-                chunk_times.append(time.time() - start)  # after the chunk's metrics reached the host
+                if log is not None:
+                    log.append(i, metrics)
+                # After the chunk's metrics reached the host; a resumed run counts from its own start.
+                chunk_times.append(log.wall_s if log is not None else time.time() - start)
                 progress.advance(status(name, config, i, metrics), description=name)
 
-            _, metrics = run(trainer, keys, on_chunk)
+            _, metrics = run(trainer, keys, on_chunk, checkpoint=spec)
             jax.block_until_ready(metrics)
-            per_iteration = None if env_steps_per_iteration is None else env_steps_per_iteration(config)
-            result = summarise(env, config, metrics, time.time() - start, seeds, per_iteration)
-            # Wall-clock at each evaluation (the first includes compiling): time-to-success curves.
-            result["curves"]["wall_clock_s"] = chunk_times
+            wall = log.wall_s if log is not None else time.time() - start
+            result = summarise(env, config, metrics, wall, seeds, per_iteration)
+            # Wall-clock at each evaluation run in this process (the first includes compiling):
+            # time-to-success curves; chunks restored from a checkpoint have no entry here.
+            result["curves"]["wall_clock_s"] = [float("nan")] * start_chunk + chunk_times
             if run_dir is not None:
                 (run_dir / "methods").mkdir(exist_ok=True)
                 runs.write_json(run_dir / "methods" / (name.replace(" ", "_").replace("/", "_") + ".json"), result)

@@ -34,7 +34,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from experiments import common
-from hid_jax import runs
+from hid_jax import runs, training
 from hid_jax.cli import field, parse_config
 
 EPISODE_LENGTH = 50  # every Fetch task (gymnasium-robotics' max_episode_steps)
@@ -333,7 +333,8 @@ def main(task: str, experiment: str, methods: Mapping[str, Method], figure_keys:
     exp = parse_config(Options, presets_for_backend(presets, backend), argv, description=description,
                        prog=f"python -m experiments.{experiment}")
     enable_compile_cache(exp.compile_cache)
-    run_dir = runs.prepare_run_dir(exp.out, exp.overwrite)
+    run_dir = runs.prepare_run_dir(exp.out, exp.overwrite, resume=bool(exp.resume))
+    runs.save_config(run_dir, exp)
     names = select(exp, methods, figure_keys)
     env = make_env(task, exp.batching)
     configs = {n: method_config(methods[n], exp) for n in names}
@@ -344,8 +345,12 @@ def main(task: str, experiment: str, methods: Mapping[str, Method], figure_keys:
               + (f"; reruns load it from {exp.compile_cache}" if exp.compile_cache else ""), flush=True)
     start = time.time()
     make_trainer = lambda name, config: family_module(methods[name].family).make_train(env, config)
-    results = common.run_methods(env, configs, exp.seeds, exp.seed, parallel=exp.parallel_methods, run_dir=run_dir,
-                                 make_trainer=make_trainer, status=status)
+    # The trainers draw their evaluation episodes from a fixed key: the set is fixed by the
+    # env (in the fingerprint) and eval_episodes (in the trainer config).
+    with runs.exit_codes(run_dir), training.stop_on_signals():
+        results = common.run_methods(env, configs, exp.seeds, exp.seed, parallel=exp.parallel_methods,
+                                     run_dir=run_dir, make_trainer=make_trainer, status=status,
+                                     eval_fingerprint="trainer default eval key", **exp.checkpointing())
     at_paper_budget = exp.steps == PAPER_STEPS
     rows = []
     for name, r in results.items():

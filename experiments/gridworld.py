@@ -20,7 +20,7 @@ import jax.numpy as jnp
 
 import envs
 from experiments import common
-from hid_jax import runs
+from hid_jax import runs, training
 from hid_jax.cli import field, parse_config
 from hid_jax.discrete import DiscreteConfig
 
@@ -126,15 +126,17 @@ def method_config(name: str, exp: GridWorldExperiment) -> DiscreteConfig:
 
 def main(argv=None) -> dict:
     exp = parse_config(GridWorldExperiment, PRESETS, argv, description=__doc__, prog="python -m experiments.gridworld")
-    run_dir = runs.prepare_run_dir(exp.out, exp.overwrite)
+    run_dir = runs.prepare_run_dir(exp.out, exp.overwrite, resume=bool(exp.resume))
+    runs.save_config(run_dir, exp)
     names = common.select_methods(exp.methods, METHODS, {k: FIGURES[v]["methods"] for k, v in FIGURE_KEYS.items()})
     env = envs.make("GridWorld", size=exp.size)
     eval_states = env.evaluation_set(exp.eval_maps)
     budget = 2 * jax.vmap(env.optimal_steps)(eval_states)
     start = time.time()
     configs = {name: method_config(name, exp) for name in names}
-    results = common.run_methods(env, configs, exp.seeds, exp.seed, eval_states, budget, int(jnp.max(budget)),
-                                 parallel=exp.parallel_methods, run_dir=run_dir)
+    with runs.exit_codes(run_dir), training.stop_on_signals():
+        results = common.run_methods(env, configs, exp.seeds, exp.seed, eval_states, budget, int(jnp.max(budget)),
+                                     parallel=exp.parallel_methods, run_dir=run_dir, **exp.checkpointing())
     # The paper's values are for 16x16 maps; don't draw them beside other sizes.
     figures = FIGURES if exp.size == 16 else {t: {k: v for k, v in f.items() if k != "reference"} for t, f in FIGURES.items()}
     summary = common.write_outputs(run_dir, "gridworld", exp, results, time.time() - start, figures)

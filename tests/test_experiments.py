@@ -80,3 +80,29 @@ def test_bitflip_run_folder_and_summary_schema(tmp_path):
     with pytest.raises(SystemExit) as e:
         bitflip.main(["--preset", "quick", "--n-bits", "4", "--out", str(out)])
     assert e.value.code == 2
+
+
+def test_bitflip_resume_continues_to_the_same_result(tmp_path):
+    """An experiment run of N chunks, resumed with a 2N budget, ends as a 2N run from the start:
+    same curves, same summary numbers, each chunk once in metrics.jsonl; config.json beside it."""
+    common = ["--preset", "quick", "--n-bits", "4", "--eval-every", "5", "--methods", "HER,HER+0.10ID",
+              "--seeds", "2", "--checkpoint-every", "1"]
+    # 16 envs x 7-step episodes x 5 iterations = 560 env steps per chunk: 1 chunk, resumed to 2
+    full = bitflip.main(common + ["--frames", "1120", "--out", str(tmp_path / "full")])
+    part = bitflip.main(common + ["--frames", "560", "--out", str(tmp_path / "part")])
+    assert json.loads((tmp_path / "part" / "config.json").read_text())["frames"] == 560
+    assert part["methods"]["HER"]["env_steps"] * 2 == full["methods"]["HER"]["env_steps"]
+    resumed = bitflip.main(["--resume", str(tmp_path / "part"), "--frames", "1120"])
+    for name, r in full["methods"].items():
+        for key in ("success_mean", "return_last100_mean", "env_steps"):
+            assert resumed["methods"][name][key] == r[key], (name, key)
+    curves = lambda d: json.loads((tmp_path / d / "curves.json").read_text())
+    assert curves("part") == curves("full")
+    lines = [json.loads(l) for l in (tmp_path / "part" / "metrics.jsonl").read_text().splitlines()]
+    for name in full["methods"]:
+        assert sorted(l["chunk"] for l in lines if l["method"] == name) == [1, 2]
+    # --resume with --overwrite, or a folder without a run, exits 2 before compiling
+    for argv in (["--resume", str(tmp_path / "part"), "--overwrite", "true"], ["--resume", str(tmp_path / "none")]):
+        with pytest.raises(SystemExit) as e:
+            bitflip.main(argv)
+        assert e.value.code == 2
