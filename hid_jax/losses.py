@@ -70,3 +70,67 @@ def masked_mean(x, mask=None):
         return jnp.mean(x)
     mask = mask.astype(x.dtype)
     return jnp.sum(x * mask) / jnp.maximum(jnp.sum(mask), 1.0)
+
+
+# --- PPO (Schulman et al. 2017; GAE: Schulman et al. 2016) -------------------------
+def gaussian_log_prob(mean, log_std, x):
+    """Log density of ``x`` under a diagonal Gaussian ``N(mean, exp(log_std)^2)``, summed over the last axis."""
+    z = (x - mean) * jnp.exp(-log_std)
+    return jnp.sum(-0.5 * z ** 2 - log_std - 0.5 * jnp.log(2.0 * jnp.pi), axis=-1)
+
+
+def gaussian_entropy(log_std):
+    """Entropy of a diagonal Gaussian with log-std ``log_std`` (last axis = action dims)."""
+    return jnp.sum(log_std + 0.5 * jnp.log(2.0 * jnp.pi * jnp.e), axis=-1)
+
+
+def gae(reward, value, next_value, terminal, done, gamma, lam):
+    """Generalised advantage estimates and returns for ``(B, T)`` rows of transitions.
+
+    ``delta_t = r_t + gamma * (1 - terminal_t) * next_value_t - value_t`` and
+    ``A_t = delta_t + gamma * lam * (1 - done_t) * A_{t+1}``.  ``terminal_t``: transition t
+    entered a true terminal state (no bootstrap); ``done_t``: the episode ends after t
+    (terminal *or* truncated by the time limit, which still bootstraps from
+    ``next_value_t``).  ``done`` must be set wherever ``terminal`` is.  Returns
+    ``(advantages, returns = advantages + value)``.
+    """
+    f = lambda x: jnp.swapaxes(jnp.asarray(x, jnp.float32), 0, 1)  # time-major for the scan
+
+    def step(next_adv, inp):
+        r, v, nv, term, d = inp
+        adv = r + gamma * (1.0 - term) * nv - v + gamma * lam * (1.0 - d) * next_adv
+        return adv, adv
+
+    _, adv = jax.lax.scan(step, jnp.zeros(jnp.shape(reward)[:1], jnp.float32),
+                          tuple(map(f, (reward, value, next_value, terminal, done))), reverse=True)
+    adv = jnp.swapaxes(adv, 0, 1)
+    return adv, adv + value
+
+
+def normalized_advantages(advantage, mask=None, eps=1e-8):
+    """``(A - mean) / (std + eps)`` over the ``mask`` rows (PPO's per-minibatch normalisation)."""
+    mean = masked_mean(advantage, mask)
+    std = jnp.sqrt(masked_mean((advantage - mean) ** 2, mask))
+    return (advantage - mean) / (std + eps)
+
+
+def ppo_clip_loss(log_prob, old_log_prob, advantage, clip, mask=None, dual_clip=0.0, max_log_ratio=20.0):
+    """Clipped surrogate ``-mean min(rho * A, clip(rho, 1 - clip, 1 + clip) * A)``, ``rho = exp(logp - old_logp)``.
+
+    ``dual_clip = c > 1`` (Ye et al. 2020) also bounds the rows with ``A < 0`` from below by
+    ``c * A``, so a row whose ratio has run far above 1 stops pushing (off-policy rows, e.g.
+    hindsight-relabelled ones, can have huge ratios); 0 = plain PPO.  ``|log rho|`` is capped
+    at ``max_log_ratio`` only to keep ``exp`` finite (such a row's gradient is then 0).
+    """
+    log_ratio = jnp.clip(log_prob - jax.lax.stop_gradient(old_log_prob), -max_log_ratio, max_log_ratio)
+    ratio = jnp.exp(log_ratio)
+    adv = jax.lax.stop_gradient(advantage)
+    surrogate = jnp.minimum(ratio * adv, jnp.clip(ratio, 1.0 - clip, 1.0 + clip) * adv)
+    if dual_clip:
+        surrogate = jnp.where(adv < 0, jnp.maximum(surrogate, dual_clip * adv), surrogate)
+    return -masked_mean(surrogate, mask)
+
+
+def value_loss(value, returns, mask=None):
+    """``0.5 * mean (V - R)^2`` against fixed returns."""
+    return 0.5 * masked_mean((value - jax.lax.stop_gradient(returns)) ** 2, mask)
