@@ -211,9 +211,9 @@ def restore(run: Run, method: Optional[str] = None, seed_index: int = 0) -> Rest
     except ValueError as err:
         raise RenderError(str(err)) from None
     trainer = fc.family_module(spec_method.family).make_train(env, config)
-    if getattr(trainer.chunk, "deterministic_policy", None) is None:
+    if trainer.policy is None:
         raise RenderError(f"the {spec_method.family!r} trainer does not expose its deterministic policy "
-                          f"({fc.FAMILIES[spec_method.family].module}: chunk.deterministic_policy)")
+                          f"({fc.FAMILIES[spec_method.family].module}: Trainer.policy)")
     # The seed keys and checkpoint fingerprint of experiments.common.run_methods.
     keys = jax.random.split(jax.random.key(exp.seed), exp.seeds)
     directory = runs.checkpoint_dir(run.path, method)
@@ -267,7 +267,7 @@ class Rollout:
 
 def rollout(restored: Restored, episodes: int, seed: int = 0) -> Rollout:
     """Fresh episodes from resets drawn from ``seed``: one jitted rollout, the episodes vmapped."""
-    env, act = restored.env, restored.trainer.chunk.deterministic_policy
+    env, act = restored.env, restored.trainer.policy
     policy = lambda runner, obs, key: act(runner, obs)
 
     @jax.jit

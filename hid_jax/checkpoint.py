@@ -70,9 +70,15 @@ def env_fingerprint(env) -> Dict[str, Any]:
 
 
 def tree_digest(tree) -> str:
-    """A short hash of a pytree's array values (e.g. the evaluation states), for fingerprints."""
+    """A short hash of a pytree's array values (e.g. the evaluation states), for fingerprints.
+
+    Non-array leaves (strings, numbers) are hashed by their type and ``repr``.
+    """
     h = hashlib.sha256()
     for x in jax.tree_util.tree_leaves(tree):
+        if isinstance(x, (str, bytes)) or not hasattr(x, "dtype") and not isinstance(x, (int, float, bool, complex)):
+            h.update(f"{type(x).__name__}:{x!r}".encode())
+            continue
         x = np.asarray(jax.random.key_data(x) if _is_key(x) else x)
         h.update(f"{x.dtype}{x.shape}".encode())
         h.update(np.ascontiguousarray(x).tobytes())
@@ -136,7 +142,7 @@ def comparable(fingerprint: Mapping[str, Any]) -> Dict[str, Any]:
 
 
 def _is_key(x) -> bool:
-    return jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key)
+    return hasattr(x, "dtype") and jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key)
 
 
 def runner_structure(abstract) -> List[str]:

@@ -254,8 +254,8 @@ def make_train(env: GoalEnv, config: ContinuousConfig, eval_key: Optional[jax.Ar
 
     The evaluation episodes start from ``config.eval_episodes`` resets drawn once from
     ``eval_key`` (default a fixed key), the same set at every evaluation.
-    ``trainer.chunk.deterministic_policy(runner, obs)`` is the deterministic policy that
-    evaluation uses (one seed's runner, a batch of observations).
+    ``trainer.policy(runner, obs)`` is the deterministic policy that evaluation uses
+    (one seed's runner, a batch of observations).
     """
     config.validate()
     space = env.spec.action_space
@@ -472,7 +472,5 @@ def make_train(env: GoalEnv, config: ContinuousConfig, eval_key: Optional[jax.Ar
         runner, metrics = jax.lax.scan(iteration, runner, None, length=c.eval_every)
         return runner, {"train": metrics, **evaluate(runner)}
 
-    # The evaluation policy, public for tools that act with a restored runner (experiments/render.py):
-    # act(runner, obs) -> actions, one seed's runner and a batch of observations.
-    chunk.deterministic_policy = lambda runner, obs: deterministic(bundle_of(runner), obs, None)
-    return Trainer(init=init, chunk=chunk, config=c, num_chunks=c.num_iterations // c.eval_every)
+    return Trainer(init=init, chunk=chunk, config=c, num_chunks=c.num_iterations // c.eval_every,
+                   policy=lambda runner, obs: deterministic(bundle_of(runner), obs, None))

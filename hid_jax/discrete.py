@@ -345,4 +345,5 @@ def make_train(env: GoalEnv, config: DiscreteConfig, eval_states: Optional[State
         runner, metrics = jax.lax.scan(iteration, runner, None, length=c.eval_every)
         return runner, {"train": metrics, **evaluate(runner)}
 
-    return Trainer(init=init, chunk=chunk, config=c, num_chunks=c.num_iterations // c.eval_every)
+    return Trainer(init=init, chunk=chunk, config=c, num_chunks=c.num_iterations // c.eval_every,
+                   policy=lambda runner, obs: greedy_act((runner.q_params, runner.hid_params), obs, None))

@@ -500,4 +500,5 @@ def make_train(env: GoalEnv, config: PPOConfig, eval_key: Optional[jax.Array] = 
         runner, metrics = jax.lax.scan(iteration, runner, None, length=c.eval_every)
         return runner, {"train": metrics, **evaluate(runner)}
 
-    return Trainer(init=init, chunk=chunk, config=c, num_chunks=c.num_iterations // c.eval_every)
+    return Trainer(init=init, chunk=chunk, config=c, num_chunks=c.num_iterations // c.eval_every,
+                   policy=lambda runner, obs: deterministic(bundle_of(runner), obs, None))

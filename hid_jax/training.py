@@ -32,12 +32,18 @@ from hid_jax import parallel
 
 
 class Trainer(NamedTuple):
-    """What ``make_train`` returns (both trainers): pure ``init`` / ``chunk`` plus sizes."""
+    """What ``make_train`` returns (every trainer): pure ``init`` / ``chunk`` plus sizes.
+
+    ``policy(runner, obs) -> actions``, where a trainer provides it, is the deterministic
+    policy its evaluation uses (one seed's runner, a batch of observations): for tools
+    that act with a restored runner, such as ``experiments/render.py``.
+    """
 
     init: Callable[[jax.Array], Any]
     chunk: Callable[[Any], Tuple[Any, Dict[str, jax.Array]]]
     config: Any
     num_chunks: int
+    policy: Optional[Callable[[Any, Any], jax.Array]] = None
 
 
 # ------------------------------------------------------------------ stopping on signals

@@ -439,3 +439,12 @@ def test_kill_9_loses_at_most_the_work_since_the_last_checkpoint(reference, tmp_
 def test_resume_without_checkpoint_exits_2(tmp_path, job_env):
     rc, out, err = finish(start_job(tmp_path / "fresh", job_env, "--resume"))
     assert rc == 2 and "nothing to resume" in err, (out, err)
+
+
+def test_tree_digest_hashes_arrays_keys_and_plain_values():
+    from hid_jax.checkpoint import tree_digest
+
+    a = tree_digest({"x": np.arange(3), "k": jax.random.key(0), "tag": "eval key", "n": 3})
+    assert a == tree_digest({"x": np.arange(3), "k": jax.random.key(0), "tag": "eval key", "n": 3})
+    assert a != tree_digest({"x": np.arange(3), "k": jax.random.key(0), "tag": "other", "n": 3})
+    assert a != tree_digest({"x": np.arange(3), "k": jax.random.key(1), "tag": "eval key", "n": 3})
