@@ -61,7 +61,7 @@ from envs.core import Box, GoalEnv
 from hid_jax import hid as hidlib
 from hid_jax import losses, replay
 from hid_jax.hid import MethodFlags
-from hid_jax.discrete import Trainer, run  # noqa: F401  (run: same semantics, seeds vmapped, host work between chunks)
+from hid_jax.training import Trainer, chunked_trainer, run  # noqa: F401  (run: same semantics, seeds vmapped, host work between chunks)
 from hid_jax.rollout import collect_episodes, rollout_from
 
 RL_CHOICES = ("ddpg", "none")
@@ -468,9 +468,5 @@ def make_train(env: GoalEnv, config: ContinuousConfig, eval_key: Optional[jax.Ar
         episodes = rollout_from(env, deterministic, bundle_of(runner), jax.random.key(0), eval_states, t_len)
         return {"eval_success": jnp.mean(episodes.success)}  # is_success at the last step
 
-    def chunk(runner: Runner):
-        runner, metrics = jax.lax.scan(iteration, runner, None, length=c.eval_every)
-        return runner, {"train": metrics, **evaluate(runner)}
-
-    return Trainer(init=init, chunk=chunk, config=c, num_chunks=c.num_iterations // c.eval_every,
-                   policy=lambda runner, obs: deterministic(bundle_of(runner), obs, None))
+    return chunked_trainer(init, iteration, evaluate, c,
+                           policy=lambda runner, obs: deterministic(bundle_of(runner), obs, None))

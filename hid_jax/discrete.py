@@ -33,7 +33,7 @@ from hid_jax import hid as hidlib
 from hid_jax import losses, replay
 from hid_jax.networks import Embedding, make_network
 from hid_jax.rollout import collect_episodes, first_success_step
-from hid_jax.training import Trainer, run  # noqa: F401  (the shared chunk loop, re-exported)
+from hid_jax.training import Trainer, chunked_trainer, run  # noqa: F401  (the shared chunk loop, re-exported)
 
 RL_CHOICES = ("dqn", "none")
 HID_CHOICES = ("none", "pchid", "pehid")
@@ -341,9 +341,5 @@ def make_train(env: GoalEnv, config: DiscreteConfig, eval_states: Optional[State
                                    eval_states, eval_steps)
         return {"eval_success": jnp.mean((first <= eval_budget).astype(jnp.float32))}
 
-    def chunk(runner: Runner):
-        runner, metrics = jax.lax.scan(iteration, runner, None, length=c.eval_every)
-        return runner, {"train": metrics, **evaluate(runner)}
-
-    return Trainer(init=init, chunk=chunk, config=c, num_chunks=c.num_iterations // c.eval_every,
-                   policy=lambda runner, obs: greedy_act((runner.q_params, runner.hid_params), obs, None))
+    return chunked_trainer(init, iteration, evaluate, c,
+                           policy=lambda runner, obs: greedy_act((runner.q_params, runner.hid_params), obs, None))

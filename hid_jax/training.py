@@ -46,6 +46,20 @@ class Trainer(NamedTuple):
     policy: Optional[Callable[[Any, Any], jax.Array]] = None
 
 
+def chunked_trainer(init: Callable[[jax.Array], Any], iteration: Callable[[Any, Any], Tuple[Any, Dict]],
+                    evaluate: Callable[[Any], Dict[str, jax.Array]], config: Any,
+                    policy: Optional[Callable[[Any, Any], jax.Array]] = None) -> Trainer:
+    """The :class:`Trainer` whose chunk is ``config.eval_every`` iterations in ``lax.scan``
+    followed by ``evaluate``: ``{"train": per-iteration metrics, **evaluate(runner)}``."""
+
+    def chunk(runner):
+        runner, metrics = jax.lax.scan(iteration, runner, None, length=config.eval_every)
+        return runner, {"train": metrics, **evaluate(runner)}
+
+    return Trainer(init=init, chunk=chunk, config=config, num_chunks=config.num_iterations // config.eval_every,
+                   policy=policy)
+
+
 # ------------------------------------------------------------------ stopping on signals
 
 class Interrupted(Exception):
