@@ -114,22 +114,8 @@ class ContinuousConfig(MethodFlags):
         def bad(field, why):
             raise ValueError(f"ContinuousConfig.{field} {why}, got {getattr(self, field)!r}")
 
-        if self.rl not in RL_CHOICES:
-            bad("rl", f"must be one of {RL_CHOICES}")
-        if self.hid not in HID_CHOICES:
-            bad("hid", f"must be one of {HID_CHOICES}")
-        if self.test not in TEST_CHOICES:
-            bad("test", f"must be one of {TEST_CHOICES}")
-        if self.combine not in COMBINE_CHOICES:
-            bad("combine", f"must be one of {COMBINE_CHOICES}")
-        if self.rl == "none" and self.hid == "none":
-            bad("hid", "must be set when rl is 'none' (nothing would learn)")
-        if self.her_strategy not in replay.HER_STRATEGIES:
-            bad("her_strategy", f"must be one of {replay.HER_STRATEGIES}")
-        if not 0.0 <= self.her_prob <= 1.0:
-            bad("her_prob", "must be in [0, 1]")
-        if self.rl == "none" and self.her_prob > 0:
-            bad("her_prob", "needs rl='ddpg' (HER relabels the RL replay)")
+        self.validate_method(bad, RL_CHOICES, HID_CHOICES, TEST_CHOICES, COMBINE_CHOICES,
+                             "rl='ddpg' (HER relabels the RL replay)")
         for f in ("k_max", "num_envs", "num_iterations", "updates_per_iteration", "eval_every", "batch_size",
                   "hid_batch_size", "hid_buffer_size", "k_growth_window", "replay_transitions"):
             value = getattr(self, f)

@@ -82,22 +82,8 @@ class DiscreteConfig(hidlib.MethodFlags):
         def bad(field, why):
             raise ValueError(f"DiscreteConfig.{field} {why}, got {getattr(self, field)!r}")
 
-        if self.rl not in RL_CHOICES:
-            bad("rl", f"must be one of {RL_CHOICES}")
-        if self.hid not in HID_CHOICES:
-            bad("hid", f"must be one of {HID_CHOICES}")
-        if self.test not in hidlib.TESTS:
-            bad("test", f"must be one of {hidlib.TESTS}")
-        if self.combine not in COMBINE_CHOICES:
-            bad("combine", f"must be one of {COMBINE_CHOICES}")
-        if self.rl == "none" and self.hid == "none":
-            bad("hid", "must be set when rl is 'none' (nothing would learn)")
-        if self.her_strategy not in replay.HER_STRATEGIES:
-            bad("her_strategy", f"must be one of {replay.HER_STRATEGIES}")
-        if not 0.0 <= self.her_prob <= 1.0:
-            bad("her_prob", "must be in [0, 1]")
-        if self.rl == "none" and self.her_prob > 0:
-            bad("her_prob", "needs rl='dqn' (HER relabels the RL replay)")
+        self.validate_method(bad, RL_CHOICES, HID_CHOICES, hidlib.TESTS, COMBINE_CHOICES,
+                             "rl='dqn' (HER relabels the RL replay)")
         for f in ("k_max", "num_envs", "num_iterations", "updates_per_iteration", "eval_every", "batch_size",
                   "hid_batch_size", "target_update_every", "k_growth_window"):
             if int(getattr(self, f)) < 1:

@@ -49,6 +49,22 @@ class MethodFlags:
         """Joint training: one network trained by the RL and the HID losses."""
         return self.uses_rl and self.uses_hid and self.combine == "joint"
 
+    def validate_method(self, bad, rl_choices, hid_choices, test_choices, combine_choices, her_needs: str) -> None:
+        """The checks of the method fields every trainer config shares; ``bad(field, why)`` raises.
+
+        ``her_needs`` completes the message when HER is asked for without RL.
+        """
+        for f, choices in (("rl", rl_choices), ("hid", hid_choices), ("test", test_choices),
+                           ("combine", combine_choices), ("her_strategy", replay.HER_STRATEGIES)):
+            if getattr(self, f) not in choices:
+                bad(f, f"must be one of {choices}")
+        if self.rl == "none" and self.hid == "none":
+            bad("hid", "must be set when rl is 'none' (nothing would learn)")
+        if not 0.0 <= self.her_prob <= 1.0:
+            bad("her_prob", "must be in [0, 1]")
+        if self.rl == "none" and self.her_prob > 0:
+            bad("her_prob", f"needs {her_needs}")
+
 
 @struct.dataclass
 class Candidates:

@@ -149,21 +149,13 @@ class PPOConfig(MethodFlags):
             v = getattr(self, f)
             return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
 
-        for f, choices in (("rl", RL_CHOICES), ("hid", HID_CHOICES), ("test", TEST_CHOICES),
-                           ("combine", COMBINE_CHOICES), ("her_strategy", replay.HER_STRATEGIES)):
-            if getattr(self, f) not in choices:
-                bad(f, f"must be one of {choices}")
-        if self.rl == "none" and self.hid == "none":
-            bad("hid", "must be set when rl is 'none' (nothing would learn)")
         for f in ("her_prob", "hid_weight", "gamma", "gae_lambda", "clip_eps", "lr", "hid_lr", "ent_coef",
                   "max_grad_norm", "dual_clip", "init_log_std", "success_reward", "norm_clip", "norm_eps",
                   "k_growth_threshold"):
             if not number(f):
                 bad(f, "must be a finite number")
-        if not 0.0 <= self.her_prob <= 1.0:
-            bad("her_prob", "must be in [0, 1]")
-        if self.rl == "none" and self.her_prob > 0:
-            bad("her_prob", "needs rl='ppo' (HER relabels the PPO batch)")
+        self.validate_method(bad, RL_CHOICES, HID_CHOICES, TEST_CHOICES, COMBINE_CHOICES,
+                             "rl='ppo' (HER relabels the PPO batch)")
         for f in ("k_max", "num_envs", "num_iterations", "eval_every", "epochs", "minibatch_size",
                   "hid_batch_size", "hid_buffer_size", "k_growth_window"):
             value = getattr(self, f)
