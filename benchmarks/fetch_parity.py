@@ -30,6 +30,9 @@ import numpy as np
 import envs
 from envs.fetch import scripted
 from envs.fetch.host import HostFetch
+from benchmarks.gpu_lock import exclusive
+
+LOCK = None  # set by --gpu-lock
 
 FIXTURES = Path(__file__).resolve().parents[1] / "tests" / "fixtures" / "fetch"
 STEPS = 50
@@ -75,9 +78,11 @@ def run_mjx(env, task, xy, goal, kind, rand_actions):
     t0 = time.time()
     lowered = fn.lower(*args).compile()
     compile_s = time.time() - t0
-    t0 = time.time()
-    obs, succ, err = jax.block_until_ready(lowered(*args))
-    return np.asarray(obs), np.asarray(succ), np.asarray(err), compile_s, time.time() - t0
+    with exclusive(LOCK):
+        t0 = time.time()
+        obs, succ, err = jax.block_until_ready(lowered(*args))
+        run_s = time.time() - t0
+    return np.asarray(obs), np.asarray(succ), np.asarray(err), compile_s, run_s
 
 
 def run_host(task, xy, goal, kind, rand_actions, config):
@@ -141,7 +146,10 @@ def main():
     p.add_argument("--host", action="store_true", help="also run the C-engine twin")
     p.add_argument("--config", default="{}", help="env config overrides as a Python dict literal")
     p.add_argument("--out", default="fetch_parity.json")
+    p.add_argument("--gpu-lock", default="", help="flock file serialising GPU runs of parallel processes")
     args = p.parse_args()
+    global LOCK
+    LOCK = args.gpu_lock
     overrides = eval(args.config)  # noqa: S307 - a CLI literal
     results = {"device": str(jax.devices()[0].device_kind), "backend": jax.default_backend(),
                "jax": jax.__version__, "date": time.strftime("%Y-%m-%d"), "config": overrides,

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import time
 from pathlib import Path
 
@@ -27,6 +28,7 @@ import numpy as np
 import envs
 from envs.core import auto_reset_step
 from envs.fetch.host import HostFetch
+from benchmarks.gpu_lock import exclusive
 
 
 def parse_kv(s):
@@ -37,7 +39,7 @@ def parse_kv(s):
     return out
 
 
-def throughput(task, batch, overrides, T=50, reps=3, physics_only=False):
+def throughput(task, batch, overrides, T=50, reps=3, physics_only=False, lock=None):
     env = envs.make(task, **overrides)
 
     def run(state, key):
@@ -60,19 +62,20 @@ def throughput(task, batch, overrides, T=50, reps=3, physics_only=False):
     t0 = time.time()
     fn = jax.jit(run).lower(state, key).compile()
     compile_s = time.time() - t0
-    state, key = jax.block_until_ready(fn(state, key))
-    t0 = time.time()
-    for _ in range(reps):
-        state, key = fn(state, key)
-    jax.block_until_ready(state)
-    dt = (time.time() - t0) / reps
-    return {"task": task, "batch": batch, "config": overrides, "physics_only": physics_only,
+    with exclusive(lock):
+        state, key = jax.block_until_ready(fn(state, key))
+        t0 = time.time()
+        for _ in range(reps):
+            state, key = fn(state, key)
+        jax.block_until_ready(state)
+        dt = (time.time() - t0) / reps
+    return {"task": task, "batch": batch, "xla_flags": os.environ.get("XLA_FLAGS", ""), "config": overrides, "physics_only": physics_only,
             "steps_per_call": T, "compile_s": round(compile_s, 1), "s_per_call": round(dt, 4),
             "env_steps_per_s": round(batch * T / dt), "physics_errors_in_last_state":
                 int(np.asarray(state.info["physics_error"]).sum())}
 
 
-def interaction_test_cost(task, candidates, k, overrides, store=4096, reps=3):
+def interaction_test_cost(task, candidates, k, overrides, store=4096, reps=3, lock=None):
     """Restore ``candidates`` states gathered from a store of ``store`` states, roll k-1 steps.
 
     The rollout policy is a fixed random linear map of (obs, goal) (stands in for the
@@ -101,29 +104,46 @@ def interaction_test_cost(task, candidates, k, overrides, store=4096, reps=3):
     t0 = time.time()
     fn = jax.jit(test).lower(stored, idx, goals).compile()
     compile_s = time.time() - t0
-    jax.block_until_ready(fn(stored, idx, goals))
-    t0 = time.time()
-    for _ in range(reps):
-        r = fn(stored, idx, goals)
-    jax.block_until_ready(r)
-    dt = (time.time() - t0) / reps
+    with exclusive(lock):
+        jax.block_until_ready(fn(stored, idx, goals))
+        t0 = time.time()
+        for _ in range(reps):
+            r = fn(stored, idx, goals)
+        jax.block_until_ready(r)
+        dt = (time.time() - t0) / reps
     sim_bytes = sum(x.nbytes for x in jax.tree.leaves(stored.sim)) / store
     return {"task": task, "candidates": candidates, "k": k, "config": overrides, "compile_s": round(compile_s, 1),
             "s_per_batch": round(dt, 4), "us_per_candidate": round(dt / candidates * 1e6, 2),
             "candidates_per_s": round(candidates / dt), "stored_sim_bytes_per_state": sim_bytes}
 
 
-def host_speed(task, steps=500):
-    """MuJoCo C engine (one core, this machine's CPU) on the edited model: the env-step cost."""
+def _host_steps(task, steps=500, start_at=0.0):
+    """(begin, end) wall times of ``steps`` random-action C-engine steps (episodes of 50)."""
     h = HostFetch(task)
     rng = np.random.default_rng(0)
-    h.reset_to(h.fetch.initial_gripper_xpos[:2] + [0.1, 0.1], h.fetch.initial_gripper_xpos)
+    start = h.fetch.initial_gripper_xpos[:2] + [0.1, 0.1]
+    h.reset_to(start, h.fetch.initial_gripper_xpos)
+    time.sleep(max(0.0, start_at - time.time()))
     t0 = time.time()
     for i in range(steps):
         h.step(rng.uniform(-1, 1, 4))
         if (i + 1) % 50 == 0:
-            h.reset_to(h.fetch.initial_gripper_xpos[:2] + [0.1, 0.1], h.fetch.initial_gripper_xpos)
-    return {"task": task, "host_c_engine_steps_per_s_one_core": round(steps / (time.time() - t0))}
+            h.reset_to(start, h.fetch.initial_gripper_xpos)
+    return t0, time.time()
+
+
+def host_speed(task, steps=500):
+    """MuJoCo C engine on the edited model, this machine's CPU: one core, and one process per core
+    (all starting together once built)."""
+    import multiprocessing as mp
+
+    t0, t1 = _host_steps(task, steps)
+    procs = os.cpu_count() or 1
+    with mp.get_context("spawn").Pool(procs) as pool:
+        spans = pool.starmap(_host_steps, [(task, steps * 4, time.time() + 15.0)] * procs)
+    begin, end = min(b for b, _ in spans), max(e for _, e in spans)
+    return {"task": task, "host_c_engine_steps_per_s_one_core": round(steps / (t1 - t0)),
+            "host_c_engine_steps_per_s_all_cores": round(procs * steps * 4 / (end - begin)), "cpu_cores": procs}
 
 
 def main():
@@ -134,6 +154,7 @@ def main():
     p.add_argument("--host", nargs="*", default=[])
     p.add_argument("--T", type=int, default=50)
     p.add_argument("--out", default="fetch_throughput.json")
+    p.add_argument("--gpu-lock", default="", help="flock file serialising GPU timings of parallel processes")
     args = p.parse_args()
     res = {"device": str(jax.devices()[0].device_kind), "backend": jax.default_backend(), "jax": jax.__version__,
            "mujoco": mujoco.__version__, "date": time.strftime("%Y-%m-%d"), "runs": [], "itest": [], "host": []}
@@ -148,14 +169,14 @@ def main():
     for spec, phys in [(s, False) for s in args.runs] + [(s, True) for s in args.physics_only]:
         parts = spec.split(":")
         r = throughput(parts[0], int(parts[1]), parse_kv(parts[2] if len(parts) > 2 else ""), T=args.T,
-                       physics_only=phys)
+                       physics_only=phys, lock=args.gpu_lock)
         res["runs"].append(r)
         print(r, flush=True)
         save()
     for spec in args.itest:
         parts = spec.split(":")
         r = interaction_test_cost(parts[0], int(parts[1]), int(parts[2]),
-                                  parse_kv(parts[3] if len(parts) > 3 else ""))
+                                  parse_kv(parts[3] if len(parts) > 3 else ""), lock=args.gpu_lock)
         res["itest"].append(r)
         print(r, flush=True)
         save()

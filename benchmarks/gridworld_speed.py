@@ -25,6 +25,9 @@ import envs
 from experiments.gridworld import GridWorldExperiment, method_config
 from hid_jax import runs
 from hid_jax.discrete import make_train
+from benchmarks.gpu_lock import exclusive
+
+LOCK = None  # set by --gpu-lock
 
 
 def time_vin(env, conv, seeds, batch=32, repeats=50):
@@ -42,10 +45,12 @@ def time_vin(env, conv, seeds, batch=32, repeats=50):
         return jax.lax.scan(one, params, None, length=repeats)[0]
 
     f = jax.jit(steps).lower(params).compile()
-    jax.block_until_ready(f(params))
-    t0 = time.time()
-    jax.block_until_ready(f(params))
-    return {"vin_grad_step_s": (time.time() - t0) / repeats, "conv": conv, "seeds": seeds, "batch": batch}
+    with exclusive(LOCK):
+        jax.block_until_ready(f(params))
+        t0 = time.time()
+        jax.block_until_ready(f(params))
+        dt = time.time() - t0
+    return {"vin_grad_step_s": dt / repeats, "conv": conv, "seeds": seeds, "batch": batch}
 
 
 def time_method(env, name, exp, conv, seeds, eval_states, budget, overrides=None):
@@ -59,14 +64,15 @@ def time_method(env, name, exp, conv, seeds, eval_states, budget, overrides=None
     t0 = time.time()
     chunk = jax.jit(jax.vmap(trainer.chunk)).lower(runner).compile()
     compile_s = time.time() - t0
-    runner, m = chunk(runner)
-    jax.block_until_ready(m)
-    times = []
-    for _ in range(2):
-        t0 = time.time()
+    with exclusive(LOCK):
         runner, m = chunk(runner)
         jax.block_until_ready(m)
-        times.append(time.time() - t0)
+        times = []
+        for _ in range(2):
+            t0 = time.time()
+            runner, m = chunk(runner)
+            jax.block_until_ready(m)
+            times.append(time.time() - t0)
     per_iter = min(times) / config.eval_every
     return {"method": name, "conv": conv, "seeds": seeds, "overrides": overrides or {}, "compile_s": compile_s, "s_per_iteration": per_iter,
             "projected_500_episodes_s": per_iter * 500, "eval_success": float(jnp.mean(m["eval_success"]))}
@@ -82,7 +88,10 @@ def main():
     p.add_argument("--variants", default="", help="'|'-separated override groups 'field=value;field=value'")
     p.add_argument("--vin-only", action="store_true", help="only the VIN gradient-step micro-benchmark")
     p.add_argument("--out", default="")
+    p.add_argument("--gpu-lock", default="", help="flock file serialising GPU timings of parallel processes")
     a = p.parse_args()
+    global LOCK
+    LOCK = a.gpu_lock
     env = envs.make("GridWorld")
     rows = []
 
@@ -103,7 +112,7 @@ def main():
     exp = GridWorldExperiment(eval_every=a.iterations)
     ev = env.evaluation_set(a.eval_maps)
     budget = 2 * jax.vmap(env.optimal_steps)(ev)
-    for name in a.methods.split(","):
+    for name in a.methods.replace("_", " ").split(","):
         for conv in a.convs.split(","):
             for overrides in variants:
                 rows.append(time_method(env, name, exp, conv, a.seeds, ev, budget, overrides))

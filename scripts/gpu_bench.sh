@@ -15,6 +15,18 @@ else
   export PYTHONPATH=$PWD
 fi
 lim() { local s=$1; shift; echo "=== [$s s] $*"; timeout "$s" "$@" 2>&1 | grep -v -i warning | tail -60; }
+# Parallel jobs: each "name|env-assignments|module args" line runs at once (the XLA compiles
+# overlap on the CPU cores); GPU timings are serialised through benchmarks.gpu_lock.
+par() {
+  local limit=$1 dir=/tmp/par; shift; rm -rf "$dir"; mkdir -p "$dir"
+  while IFS='|' read -r name vars cmd; do
+    [ -z "$name" ] && continue
+    ( env $vars XLA_PYTHON_CLIENT_PREALLOCATE=false timeout "$limit" python3 -m $cmd --gpu-lock "$dir/gpu.lock" \
+        --out "$dir/$name.json" > "$dir/$name.log" 2>&1; echo "rc=$?" >> "$dir/$name.log" ) &
+  done
+  wait
+  for f in "$dir"/*.log; do echo "--- $f"; grep -v -i -E "warning|warp" "$f" | tail -8; done
+}
 for part in "$@"; do
   case "$part" in
     gridworld_env)
@@ -31,6 +43,32 @@ for part in "$@"; do
     fetch_parity)
       lim 200 python3 -m benchmarks.fetch_parity --out "$out/fetch_parity.json" --host
       MUJOCO_GL=egl lim 50 python3 -m benchmarks.fetch_render_check --out "$out/fetch_frames.png" ;;
+    profile)
+      # Fetch speed levers, Interaction TEST cost, parity (also without the weld bias), GridWorld
+      # iteration time: ~9 minutes on one H100 with every compile running at once.
+      par 440 <<'JOBS'
+push4k||benchmarks.fetch_throughput --T 10 --runs FetchPush:4096
+push16k||benchmarks.fetch_throughput --T 10 --runs FetchPush:16384
+push64k||benchmarks.fetch_throughput --T 10 --runs FetchPush:65536
+phys16k||benchmarks.fetch_throughput --T 10 --runs --physics-only FetchPush:16384
+phys16k_noweld||benchmarks.fetch_throughput --T 10 --runs --physics-only FetchPush:16384:weld_bias=False
+phys16k_ls4||benchmarks.fetch_throughput --T 10 --runs --physics-only FetchPush:16384:ls_iterations=4
+phys16k_sub10||benchmarks.fetch_throughput --T 10 --runs --physics-only FetchPush:16384:substeps=10
+push16k_nofold|XLA_FLAGS=--xla_disable_hlo_passes=constant_folding|benchmarks.fetch_throughput --T 10 --runs FetchPush:16384
+itest||benchmarks.fetch_throughput --runs --itest FetchPush:16384:5
+slide16k||benchmarks.fetch_throughput --T 10 --runs FetchSlide:16384
+pnp16k||benchmarks.fetch_throughput --T 10 --runs FetchPickAndPlace:16384
+reach16k||benchmarks.fetch_throughput --T 10 --runs FetchReach:16384
+parity_a||benchmarks.fetch_parity --host --tasks FetchReach FetchPush
+parity_b||benchmarks.fetch_parity --host --tasks FetchSlide FetchPickAndPlace
+parity_noweld||benchmarks.fetch_parity --tasks FetchReach FetchPush --config {'weld_bias':False}
+grid_a||benchmarks.gridworld_speed --methods PCHID-5+HER --convs shift --iterations 4 --variants updates_per_iteration=1
+grid_b||benchmarks.gridworld_speed --methods DQN+HER,PCHID_interaction --convs shift --iterations 4
+JOBS
+      MUJOCO_GL=egl lim 50 python3 -m benchmarks.fetch_render_check --out "$out/fetch_frames.png"
+      lim 60 python3 -m benchmarks.fetch_throughput --runs --host FetchPush FetchSlide --out /tmp/par/host.json
+      python3 -m benchmarks.merge_results "$out/profile.json" /tmp/par/*.json
+      tar czf "$out/profile_logs.tgz" -C /tmp/par . ;;
     *) echo "unknown part $part"; exit 2 ;;
   esac
 done

@@ -164,6 +164,8 @@ def test_config_validation_names_the_field():
         envs.make("FetchReach", substeps=-3)
     with pytest.raises(ValueError, match="physics_limit"):
         envs.make("FetchSlide", physics_limit=float("nan"))
+    with pytest.raises(ValueError, match="weld_bias"):
+        envs.make("FetchReach", weld_bias=1)
     with pytest.raises(ValueError, match="bogus"):
         envs.make("FetchPickAndPlace", bogus=1)
 

@@ -36,6 +36,8 @@ class FetchConfig(EnvConfig):
     """Options of every Fetch task (the defaults are the parity-checked setting).
 
     iterations / ls_iterations / substeps: MJX solver levers (see README for parity).
+    weld_bias: add MuJoCo C's ``Jdot @ qvel`` term to the mocap weld (see ``physics_step``);
+        False runs plain ``mjx.step`` physics (faster; the gripper lags ~0.2 mm per step).
     physics_limit: |qvel| above this (or any non-finite value) counts as exploded physics.
     """
 
@@ -43,6 +45,7 @@ class FetchConfig(EnvConfig):
     ls_iterations: int = fm.PhysicsOptions.ls_iterations
     substeps: int = fm.PhysicsOptions.substeps
     palm_contact: bool = fm.PhysicsOptions.palm_contact
+    weld_bias: bool = True
     physics_limit: float = 1e3
 
     def validate(self) -> None:
@@ -52,8 +55,9 @@ class FetchConfig(EnvConfig):
                 raise ValueError(f"Fetch: {name} must be a positive int, got {v!r}")
         if self.substeps > 200:
             raise ValueError(f"Fetch: substeps must be <= 200, got {self.substeps!r}")
-        if not isinstance(self.palm_contact, bool):
-            raise ValueError(f"Fetch: palm_contact must be a bool, got {self.palm_contact!r}")
+        for name in ("palm_contact", "weld_bias"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"Fetch: {name} must be a bool, got {getattr(self, name)!r}")
         if not isinstance(self.physics_limit, (int, float)) or not self.physics_limit > 0:
             raise ValueError(f"Fetch: physics_limit must be a positive number, got {self.physics_limit!r}")
 
@@ -255,6 +259,8 @@ class FetchEnv(GoalEnv):
         the weld rows' ``efc_aref`` corrected between velocity and acceleration stages.
         """
         m = self.mx
+        if not self.config.weld_bias:
+            return mjx.step(m, d)
         d = mjx.fwd_position(m, d)
         d = mjx.fwd_velocity(m, d)
         d = self._weld_bias(d)
