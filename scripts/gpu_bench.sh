@@ -69,6 +69,11 @@ JOBS
       lim 60 python3 -m benchmarks.fetch_throughput --runs --host FetchPush FetchSlide --out /tmp/par/host.json
       python3 -m benchmarks.merge_results "$out/profile.json" /tmp/par/*.json
       tar czf "$out/profile_logs.tgz" -C /tmp/par . ;;
+    gridworld_sweep)
+      # The 16x16 paper sweep: 14 methods x 10 seeds x 500 episodes, all methods at once.
+      lim 540 python3 -m experiments.gridworld --preset paper --parallel-methods 14 --checkpoint-every 1000 \
+        --overwrite --out /tmp/gridworld
+      tar czf "$out/gridworld_sweep.tgz" --exclude=checkpoints -C /tmp gridworld ;;
     *) echo "unknown part $part"; exit 2 ;;
   esac
 done

@@ -21,8 +21,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 DEVICES = 4
 # Buffer sizes unlike any other size in the tiny runs, so the compiled HLO can be searched for them.
-REPLAY_EPISODES = {"discrete": 512, "continuous": 128}
-HID_ITEMS = {"discrete": 1024, "continuous": 768}
+REPLAY_EPISODES = {"discrete": 512, "continuous": 128, "ppo": 0}
+HID_ITEMS = {"discrete": 1024, "continuous": 768, "ppo": 896}
 
 
 # ------------------------------------------------------------------ the pytest side
@@ -76,6 +76,12 @@ def test_continuous_four_devices_match_one(tmp_path):
     assert any("obs_norm" in k for k in r["other_leaves"])  # normalisers replicated
 
 
+def test_ppo_four_devices_match_one(tmp_path):
+    r = run_job("ppo", tmp_path)
+    check_common(r, "ppo")
+    assert "num_envs=6 does not divide over 4 devices" in r["indivisible_error"]
+
+
 # ------------------------------------------------------------------ the subprocess side
 
 def _job(kind: str, out: Path) -> dict:
@@ -100,6 +106,14 @@ def _job(kind: str, out: Path) -> dict:
                                 hidden=(16,), target_update_every=3)
         eval_states = jax.vmap(env.reset)(jax.random.split(jax.random.key(5), 8))
         make = lambda cfg: make_train(env, cfg, eval_states=eval_states)
+    elif kind == "ppo":
+        from hid_jax.ppo import PPOConfig, make_train
+
+        env = envs.make("PointReach")
+        config = PPOConfig(her_prob=0.8, hid="pehid", k_max=2, test="interaction", combine="joint", num_envs=4,
+                           eval_every=2, num_iterations=4, eval_episodes=100, epochs=2, minibatch_size=40,
+                           hid_batch_size=16, hid_buffer_size=HID_ITEMS[kind], hidden=(16, 16))
+        make = lambda cfg: make_train(env, cfg)
     else:
         from hid_jax.continuous import ContinuousConfig, make_train
 
