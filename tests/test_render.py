@@ -114,3 +114,26 @@ def test_restore_rollout_and_gif(tiny_run, tmp_path):
     assert result.video.shape == (t, 48, 64, 3) and result.video.dtype == np.uint8
     assert np.abs(gif[-1].astype(int) - gif[0].astype(int)).sum() > 0  # frames change over the episode
     assert len({f.tobytes() for f in result.video}) > t // 2
+
+
+def test_mp4_and_gif_writers_round_trip(tmp_path):
+    """Frames written as MP4 (imageio-ffmpeg, installed by the test extra) and GIF read back."""
+    import imageio.v2 as imageio
+
+    rng = np.random.default_rng(0)
+    video = np.zeros((12, 48, 64, 3), np.uint8)
+    for i in range(len(video)):  # a bright square moving right on a noisy background
+        video[i] = rng.integers(0, 40, (48, 64, 3))
+        video[i, 16:32, 4 * i:4 * i + 16] = 255
+    mp4, gif = tmp_path / "v.mp4", tmp_path / "v.gif"
+    render.write_video(mp4, video)
+    render.write_video(gif, video)
+    back = np.stack(imageio.mimread(mp4))
+    assert back.shape == video.shape
+    # lossy codec: the moving square is where it was in every frame
+    for i, f in enumerate(back):
+        col = f[16:32].mean(axis=(0, 2))
+        assert abs(int(np.argmax(col)) - (4 * i + 8)) <= 8, i
+    assert np.abs(back.astype(int) - video.astype(int)).mean() < 20
+    gif_back = np.stack(imageio.mimread(gif))[..., :3]
+    assert gif_back.shape == video.shape
