@@ -1,0 +1,95 @@
+"""Time a Fetch training chunk and split it into its parts (rollout, relabel, TEST, update).
+
+    python -m benchmarks.fetch_train_speed --task FetchPush --method PEHID \
+        --options "num_envs=512;updates_per_iteration=200" --variants "updates_per_iteration=1" --out t.json
+
+Each variant re-times the chunk with config overrides, so differences give the parts:
+``updates_per_iteration=1`` leaves rollout + relabel + TEST + evaluation;
+``k_max=1`` on top of it drops the Interaction TEST (1-step HID needs none); ``her_prob=0``
+drops HER relabelling.  ``--options`` are experiment options (``FetchExperiment`` fields)
+shared by every variant; ``--variants`` are ``|``-separated groups of ``;``-separated
+trainer-config overrides.  Seeds are vmapped as in the experiments.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import time
+from pathlib import Path
+
+import jax
+
+from benchmarks.gpu_lock import exclusive
+from experiments import fetch_common as fc
+from hid_jax import runs
+
+
+def parse_groups(text: str):
+    groups = []
+    for group in filter(None, text.split("|")):
+        kv = {}
+        for item in filter(None, group.split(";")):
+            k, v = item.split("=", 1)
+            kv[k.strip()] = eval(v)  # noqa: S307 - CLI literal
+        groups.append(kv)
+    return groups
+
+
+def time_chunk(task, method_name, exp, overrides, seeds, reps, lock):
+    methods = {**fc.TABLE1_METHODS, **fc.REACH_METHODS}
+    method = methods[method_name]
+    config = dataclasses.replace(fc.method_config(method, exp), **overrides)
+    env = fc.make_env(task, exp.batching)
+    trainer = fc.family_module(method.family).make_train(env, config)
+    keys = jax.random.split(jax.random.key(0), seeds)
+    runner = jax.jit(jax.vmap(trainer.init))(keys)
+    t0 = time.time()
+    chunk = jax.jit(jax.vmap(trainer.chunk)).lower(runner).compile()
+    compile_s = time.time() - t0
+    with exclusive(lock):
+        runner, m = chunk(runner)
+        jax.block_until_ready(m)
+        times = []
+        for _ in range(reps):
+            t0 = time.time()
+            runner, m = chunk(runner)
+            jax.block_until_ready(m)
+            times.append(time.time() - t0)
+    per_chunk = min(times)
+    steps = config.eval_every * config.num_envs * fc.EPISODE_LENGTH * seeds
+    return {"task": task, "method": method_name, "overrides": overrides, "seeds": seeds,
+            "num_envs": config.num_envs, "updates_per_iteration": getattr(config, "updates_per_iteration", None),
+            "iterations_per_chunk": config.eval_every, "compile_s": round(compile_s, 1),
+            "s_per_chunk": round(per_chunk, 4), "s_per_iteration": round(per_chunk / config.eval_every, 5),
+            "env_steps_per_s": round(steps / per_chunk), "eval_success": float(jax.numpy.mean(m["eval_success"]))}
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--task", default="FetchPush")
+    p.add_argument("--method", default="PEHID")
+    p.add_argument("--options", default="", help="';'-separated FetchExperiment field=value")
+    p.add_argument("--variants", default="", help="'|'-separated override groups; the plain config is timed first")
+    p.add_argument("--no-base", action="store_true", help="time only the variants")
+    p.add_argument("--seeds", type=int, default=1)
+    p.add_argument("--reps", type=int, default=2)
+    p.add_argument("--gpu-lock", default="")
+    p.add_argument("--out", default="fetch_train_speed.json")
+    a = p.parse_args()
+    options = (parse_groups(a.options) or [{}])[0]
+    exp = fc.FetchExperiment(**options)
+    exp.validate()
+    rows = []
+    variants = ([] if a.no_base else [{}]) + parse_groups(a.variants)
+    for overrides in variants:
+        rows.append(time_chunk(a.task, a.method, exp, overrides, a.seeds, a.reps, a.gpu_lock))
+        print(json.dumps(rows[-1]), flush=True)
+        Path(a.out).write_text(json.dumps({"device": runs.device_description(), "jax": jax.__version__,
+                                           "date": time.strftime("%Y-%m-%d"), "options": options, "rows": rows},
+                                          indent=1))
+
+
+if __name__ == "__main__":
+    main()
