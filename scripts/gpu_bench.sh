@@ -74,19 +74,26 @@ JOBS
       lim 540 python3 -m experiments.gridworld --preset paper --parallel-methods 14 --checkpoint-every 1000 \
         --overwrite --out /tmp/gridworld
       tar czf "$out/gridworld_sweep.tgz" --exclude=checkpoints -C /tmp gridworld ;;
-    fetch_train)
-      # FetchPush PEHID (+DDPG+HER, joint) to 0.9: the whole run, and the chunk split into parts.
-      # FETCH_OPTS: experiment options for both, e.g. "--num-envs 512 --steps 5120000 ...".
+    fetch_train|fetch_parts)
+      # FetchPush PEHID (+DDPG+HER, joint): fetch_train runs it to the end (time to 0.9 in its
+      # summary); fetch_parts times one chunk and its parts, one process per variant.
+      # FETCH_OPTS: experiment options, e.g. "--num-envs 512 --steps 5120000 ...".
       opts="${FETCH_OPTS:---num-envs 256 --steps 2560000 --eval-every 5 --updates-per-iteration 100 --batch-size 4096}"
-      kv=$(python3 -c "import sys;a=sys.argv[1].split();print(';'.join(a[i][2:].replace('-','_')+'='+a[i+1] for i in range(0,len(a),2)))" "$opts")
-      ( par 300 <<JOBS
-parts||benchmarks.fetch_train_speed --task FetchPush --method PEHID --options $kv --no-base --variants updates_per_iteration=1|updates_per_iteration=1;k_max=1|updates_per_iteration=1;k_max=1;her_prob=0.0
+      if [ "$part" = fetch_train ]; then
+        lim 570 python3 -m experiments.fetch_push --preset paper --methods PEHID --seeds 1 $opts \
+          --checkpoint-every 1000 --overwrite --out /tmp/fetch_push
+        tar czf "$out/fetch_push.tgz" --exclude=checkpoints -C /tmp fetch_push
+      else
+        kv=$(python3 -c "import sys;a=sys.argv[1].split();print(';'.join(a[i][2:].replace('-','_')+'='+a[i+1] for i in range(0,len(a),2)))" "$opts")
+        sp="benchmarks.fetch_train_speed --task FetchPush --method PEHID --options $kv"
+        par 500 <<JOBS
+base||$sp
+no_updates||$sp --no-base --variants updates_per_iteration=1
+no_test||$sp --no-base --variants updates_per_iteration=1;k_max=1
+no_relabel||$sp --no-base --variants updates_per_iteration=1;k_max=1;her_prob=0.0
 JOBS
-      ) > /tmp/parts.log 2>&1 &
-      lim 570 python3 -m experiments.fetch_push --preset paper --methods PEHID --seeds 1 $opts \
-        --checkpoint-every 1000 --overwrite --out /tmp/fetch_push
-      wait; cat /tmp/parts.log; cp /tmp/par/parts.json "$out/fetch_train_parts.json"
-      tar czf "$out/fetch_push.tgz" --exclude=checkpoints -C /tmp fetch_push ;;
+        python3 -m benchmarks.merge_results "$out/fetch_train_parts.json" /tmp/par/*.json
+      fi ;;
     *) echo "unknown part $part"; exit 2 ;;
   esac
 done
