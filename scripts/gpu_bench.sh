@@ -18,13 +18,15 @@ lim() { local s=$1; shift; echo "=== [$s s] $*"; timeout "$s" "$@" 2>&1 | grep -
 # Parallel jobs: each "name|env-assignments|module args" line runs at once (the XLA compiles
 # overlap on the CPU cores); GPU timings are serialised through benchmarks.gpu_lock.
 par() {
-  local limit=$1 dir=/tmp/par; shift; rm -rf "$dir"; mkdir -p "$dir"
+  local limit=$1 dir=/tmp/par jobs; shift; rm -rf "$dir"; mkdir -p "$dir"
+  jobs=$(cat); export GPU_LOCK_WAIT_FOR=$(grep -c . <<< "$jobs")  # timings wait for every compile
   while IFS='|' read -r name vars cmd; do
     [ -z "$name" ] && continue
     ( env $vars XLA_PYTHON_CLIENT_PREALLOCATE=false timeout "$limit" python3 -m $cmd --gpu-lock "$dir/gpu.lock" \
         --out "$dir/$name.json" > "$dir/$name.log" 2>&1; echo "rc=$?" >> "$dir/$name.log" ) &
-  done
+  done <<< "$jobs"
   wait
+  unset GPU_LOCK_WAIT_FOR
   for f in "$dir"/*.log; do echo "--- $f"; grep -v -i -E "warning|warp" "$f" | tail -8; done
 }
 for part in "$@"; do
@@ -70,9 +72,10 @@ JOBS
       python3 -m benchmarks.merge_results "$out/profile.json" /tmp/par/*.json
       tar czf "$out/profile_logs.tgz" -C /tmp/par . ;;
     gridworld_sweep)
-      # The 16x16 paper sweep: 14 methods x 10 seeds x 500 episodes, all methods at once.
-      lim 540 python3 -m experiments.gridworld --preset paper --parallel-methods 14 --checkpoint-every 1000 \
-        --overwrite --out /tmp/gridworld
+      # The 16x16 paper sweep: 14 methods x 10 seeds x 500 episodes, all methods at once
+      # (GRIDWORLD_METHODS / GRIDWORLD_LIMIT narrow it to fit a call).
+      lim "${GRIDWORLD_LIMIT:-540}" python3 -m experiments.gridworld --preset paper --methods "${GRIDWORLD_METHODS:-all}" \
+        --parallel-methods 14 --checkpoint-every 1000 --overwrite true --out /tmp/gridworld
       tar czf "$out/gridworld_sweep.tgz" --exclude=checkpoints -C /tmp gridworld ;;
     fetch_train|fetch_parts)
       # FetchPush PEHID (+DDPG+HER, joint): fetch_train runs it to the end (time to 0.9 in its
