@@ -117,6 +117,47 @@ def interaction_test_cost(task, candidates, k, overrides, store=4096, reps=3, lo
             "candidates_per_s": round(candidates / dt), "stored_sim_bytes_per_state": sim_bytes}
 
 
+def stage_costs(task, batch, overrides, reps=20, lock=None):
+    """Seconds per call of each stage of one physics substep (``FetchEnv.physics_step``), each
+    jitted alone on a mid-episode state; ``batch`` 0 = unbatched (use on a CPU, where XLA
+    compiles vmapped MJX pathologically slowly).  Shows where a substep's time goes."""
+    from mujoco import mjx
+
+    env = envs.make(task, **overrides)
+    m = env.mx
+    state = env.reset(jax.random.PRNGKey(0))
+    for i in range(5):  # a few steps in: fingers near the table, contacts live
+        state = jax.jit(env.step)(state, jnp.array([0.3, -0.2, -1.0, 0.0]))
+    sim = state.sim
+    d0 = env._data(sim.qpos, sim.qvel, sim.qacc_warmstart)
+    stages = [("fwd_position", lambda d: mjx.fwd_position(m, d)),
+              ("fwd_velocity", lambda d: mjx.fwd_velocity(m, d)),
+              ("weld_bias", env._weld_bias),
+              ("fwd_actuation", lambda d: mjx.fwd_actuation(m, d)),
+              ("fwd_acceleration", lambda d: mjx.fwd_acceleration(m, d)),
+              ("solve", lambda d: mjx.solve(m, d)),
+              ("euler", lambda d: mjx.euler(m, d))]
+    out, d = {}, d0
+    with jax.default_matmul_precision("highest"):
+        if batch:
+            d = jax.tree.map(lambda x: jnp.broadcast_to(x, (batch,) + x.shape) if isinstance(x, jax.Array) else x, d)
+        for name, fn in stages:
+            f = jax.jit(jax.vmap(fn) if batch else fn).lower(d).compile()
+            with exclusive(lock):
+                nxt = jax.block_until_ready(f(d))
+                t0 = time.time()
+                for _ in range(reps):
+                    r = f(d)
+                jax.block_until_ready(r)
+                out[name] = (time.time() - t0) / reps
+            d = nxt
+    total = sum(out.values())
+    return {"task": task, "batch": batch, "config": overrides, "s_per_call": {k: round(v, 6) for k, v in out.items()},
+            "share": {k: round(v / total, 3) for k, v in out.items()},
+            "efc_rows": int(d0._impl.efc_J.shape[-2]) if hasattr(d0._impl, "efc_J") else None,
+            "ncon": int(d0._impl.ncon) if hasattr(d0._impl, "ncon") else None, "nv": int(env.mj_model.nv)}
+
+
 def _host_steps(task, steps=500, start_at=0.0):
     """(begin, end) wall times of ``steps`` random-action C-engine steps (episodes of 50)."""
     h = HostFetch(task)
@@ -152,6 +193,7 @@ def main():
     p.add_argument("--physics-only", nargs="*", default=[])
     p.add_argument("--itest", nargs="*", default=[])
     p.add_argument("--host", nargs="*", default=[])
+    p.add_argument("--stages", nargs="*", default=[], help="Task:batch[:k=v,...] (batch 0: unbatched)")
     p.add_argument("--T", type=int, default=50)
     p.add_argument("--out", default="fetch_throughput.json")
     p.add_argument("--gpu-lock", default="", help="flock file serialising GPU timings of parallel processes")
@@ -171,6 +213,12 @@ def main():
         r = throughput(parts[0], int(parts[1]), parse_kv(parts[2] if len(parts) > 2 else ""), T=args.T,
                        physics_only=phys, lock=args.gpu_lock)
         res["runs"].append(r)
+        print(r, flush=True)
+        save()
+    for spec in args.stages:
+        parts = spec.split(":")
+        r = stage_costs(parts[0], int(parts[1]), parse_kv(parts[2] if len(parts) > 2 else ""), lock=args.gpu_lock)
+        res.setdefault("stages", []).append(r)
         print(r, flush=True)
         save()
     for spec in args.itest:

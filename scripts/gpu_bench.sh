@@ -48,24 +48,21 @@ for part in "$@"; do
     profile)
       # Fetch speed levers, Interaction TEST cost, parity (also without the weld bias), GridWorld
       # iteration time: ~9 minutes on one H100 with every compile running at once.
+      # Measured on 2026-12-14 (benchmarks/results/fetch_profile_h100.json): the push batch sweep,
+      # Reach/Slide throughput and parity, Interaction TEST cost, GridWorld iterations. Left: the
+      # physics-only levers (then perturbed by other compiles' autotuning), the stage split,
+      # PickAndPlace, and Push / PickAndPlace parity; fewer jobs than cores.
       par 440 <<'JOBS'
-push4k||benchmarks.fetch_throughput --T 10 --runs FetchPush:4096
 push16k||benchmarks.fetch_throughput --T 10 --runs FetchPush:16384
-push64k||benchmarks.fetch_throughput --T 10 --runs FetchPush:65536
 phys16k||benchmarks.fetch_throughput --T 10 --runs --physics-only FetchPush:16384
 phys16k_noweld||benchmarks.fetch_throughput --T 10 --runs --physics-only FetchPush:16384:weld_bias=False
 phys16k_ls4||benchmarks.fetch_throughput --T 10 --runs --physics-only FetchPush:16384:ls_iterations=4
 phys16k_sub10||benchmarks.fetch_throughput --T 10 --runs --physics-only FetchPush:16384:substeps=10
-push16k_nofold|XLA_FLAGS=--xla_disable_hlo_passes=constant_folding|benchmarks.fetch_throughput --T 10 --runs FetchPush:16384
-itest||benchmarks.fetch_throughput --runs --itest FetchPush:16384:5
-slide16k||benchmarks.fetch_throughput --T 10 --runs FetchSlide:16384
+stages16k||benchmarks.fetch_throughput --runs --stages FetchPush:16384
 pnp16k||benchmarks.fetch_throughput --T 10 --runs FetchPickAndPlace:16384
-reach16k||benchmarks.fetch_throughput --T 10 --runs FetchReach:16384
-parity_a||benchmarks.fetch_parity --host --tasks FetchReach FetchPush
-parity_b||benchmarks.fetch_parity --host --tasks FetchSlide FetchPickAndPlace
-parity_noweld||benchmarks.fetch_parity --tasks FetchReach FetchPush --config {'weld_bias':False}
-grid_a||benchmarks.gridworld_speed --methods PCHID-5+HER --convs shift --iterations 4 --variants updates_per_iteration=1
-grid_b||benchmarks.gridworld_speed --methods DQN+HER,PCHID_interaction --convs shift --iterations 4
+parity_push||benchmarks.fetch_parity --host --tasks FetchPush
+parity_pnp||benchmarks.fetch_parity --host --tasks FetchPickAndPlace
+parity_push_sub10||benchmarks.fetch_parity --tasks FetchPush FetchSlide --config {'substeps':10}
 JOBS
       MUJOCO_GL=egl lim 50 python3 -m benchmarks.fetch_render_check --out "$out/fetch_frames.png"
       lim 60 python3 -m benchmarks.fetch_throughput --runs --host FetchPush FetchSlide --out /tmp/par/host.json
