@@ -60,6 +60,7 @@ phys16k_ls4||benchmarks.fetch_throughput --T 10 --runs --physics-only FetchPush:
 phys16k_sub10||benchmarks.fetch_throughput --T 10 --runs --physics-only FetchPush:16384:substeps=10
 stages16k||benchmarks.fetch_throughput --runs --stages FetchPush:16384
 pnp16k||benchmarks.fetch_throughput --T 10 --runs FetchPickAndPlace:16384
+push_small||benchmarks.fetch_throughput --T 10 --runs FetchPush:120 FetchPush:1024
 parity_push||benchmarks.fetch_parity --host --tasks FetchPush
 parity_pnp||benchmarks.fetch_parity --host --tasks FetchPickAndPlace
 parity_push_sub10||benchmarks.fetch_parity --tasks FetchPush FetchSlide --config {'substeps':10}

@@ -37,7 +37,8 @@ class FetchConfig(EnvConfig):
 
     iterations / ls_iterations / substeps: MJX solver levers (see README for parity).
     weld_bias: add MuJoCo C's ``Jdot @ qvel`` term to the mocap weld (see ``physics_step``);
-        False runs plain ``mjx.step`` physics (faster; the gripper lags ~0.2 mm per step).
+        False runs plain ``mjx.step`` physics (the gripper then drifts 10-18 mm from
+        gymnasium-robotics over 50 random steps; measured in envs/fetch/README.md).
     physics_limit: |qvel| above this (or any non-finite value) counts as exploded physics.
     """
 
