@@ -125,9 +125,9 @@ def stage_costs(task, batch, overrides, reps=20, lock=None):
 
     env = envs.make(task, **overrides)
     m = env.mx
-    state = env.reset(jax.random.PRNGKey(0))
-    for i in range(5):  # a few steps in: fingers near the table, contacts live
-        state = jax.jit(env.step)(state, jnp.array([0.3, -0.2, -1.0, 0.0]))
+    state, step = env.reset(jax.random.PRNGKey(0)), jax.jit(env.step)
+    for _ in range(5):  # a few steps in: fingers near the table, contacts live
+        state = step(state, jnp.array([0.3, -0.2, -1.0, 0.0]))
     sim = state.sim
     d0 = env._data(sim.qpos, sim.qvel, sim.qacc_warmstart)
     stages = [("fwd_position", lambda d: mjx.fwd_position(m, d)),

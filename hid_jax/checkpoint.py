@@ -76,7 +76,7 @@ def tree_digest(tree) -> str:
     """
     h = hashlib.sha256()
     for x in jax.tree_util.tree_leaves(tree):
-        if isinstance(x, (str, bytes)) or not hasattr(x, "dtype") and not isinstance(x, (int, float, bool, complex)):
+        if not hasattr(x, "dtype") and not isinstance(x, (int, float, bool, complex)):  # str, None, ...
             h.update(f"{type(x).__name__}:{x!r}".encode())
             continue
         x = np.asarray(jax.random.key_data(x) if _is_key(x) else x)
