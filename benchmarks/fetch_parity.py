@@ -30,9 +30,7 @@ import numpy as np
 import envs
 from envs.fetch import scripted
 from envs.fetch.host import HostFetch
-from benchmarks.gpu_lock import exclusive
-
-LOCK = None  # set by --gpu-lock
+from benchmarks.timing import compiled, timed_calls
 
 FIXTURES = Path(__file__).resolve().parents[1] / "tests" / "fixtures" / "fetch"
 STEPS = 50
@@ -52,7 +50,8 @@ def episodes(task, f, n_scripted=None):
     return np.concatenate(xy), np.concatenate(goal), np.concatenate(kind).astype(np.int32)
 
 
-def run_mjx(env, task, xy, goal, kind, rand_actions):
+def run_mjx(env, task, xy, goal, kind, rand_actions, lock=None):
+    """All episodes as one vmapped batch; ``run_s`` is its first call after the compile (no warm-up)."""
     ctrl = scripted.CONTROLLERS[task]
     n_rand = len(rand_actions)
     acts = np.zeros((len(kind), STEPS, 4), np.float32)
@@ -73,15 +72,9 @@ def run_mjx(env, task, xy, goal, kind, rand_actions):
         obs = jnp.concatenate([s0.obs["observation"][None], obs])
         return obs, s.info["is_success"], s.info["physics_error"]
 
-    fn = jax.jit(jax.vmap(episode))
     args = [jnp.asarray(a) for a in (xy.astype(np.float32), goal.astype(np.float32), kind, acts)]
-    t0 = time.time()
-    lowered = fn.lower(*args).compile()
-    compile_s = time.time() - t0
-    with exclusive(LOCK):
-        t0 = time.time()
-        obs, succ, err = jax.block_until_ready(lowered(*args))
-        run_s = time.time() - t0
+    fn, compile_s = compiled(jax.vmap(episode), *args)
+    run_s, (obs, succ, err) = timed_calls(fn, args, 1, lock, warmup=0)
     return np.asarray(obs), np.asarray(succ), np.asarray(err), compile_s, run_s
 
 
@@ -148,8 +141,6 @@ def main():
     p.add_argument("--out", default="fetch_parity.json")
     p.add_argument("--gpu-lock", default="", help="flock file serialising GPU runs of parallel processes")
     args = p.parse_args()
-    global LOCK
-    LOCK = args.gpu_lock
     overrides = eval(args.config)  # noqa: S307 - a CLI literal
     results = {"device": str(jax.devices()[0].device_kind), "backend": jax.default_backend(),
                "jax": jax.__version__, "date": time.strftime("%Y-%m-%d"), "config": overrides,
@@ -159,7 +150,7 @@ def main():
         f = np.load(FIXTURES / f"{task}.npz")
         env = envs.make(task, **overrides)
         xy, goal, kind = episodes(task, f, args.scripted)
-        obs, succ, err, cs, rs = run_mjx(env, task, xy, goal, kind, f["rand_actions"])
+        obs, succ, err, cs, rs = run_mjx(env, task, xy, goal, kind, f["rand_actions"], args.gpu_lock)
         r = {"mjx": compare(task, f, obs, succ, kind), "compile_s": round(cs, 1), "run_s": round(rs, 2),
              "batch": int(len(kind)), "physics_errors": int(err.sum())}
         if args.host:

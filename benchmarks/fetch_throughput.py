@@ -28,7 +28,7 @@ import numpy as np
 import envs
 from envs.core import auto_reset_step
 from envs.fetch.host import HostFetch
-from benchmarks.gpu_lock import exclusive
+from benchmarks.timing import compiled, timed_calls
 
 
 def parse_kv(s):
@@ -59,16 +59,8 @@ def throughput(task, batch, overrides, T=50, reps=3, physics_only=False, lock=No
 
     state = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), batch))
     key = jax.random.PRNGKey(1)
-    t0 = time.time()
-    fn = jax.jit(run).lower(state, key).compile()
-    compile_s = time.time() - t0
-    with exclusive(lock):
-        state, key = jax.block_until_ready(fn(state, key))
-        t0 = time.time()
-        for _ in range(reps):
-            state, key = fn(state, key)
-        jax.block_until_ready(state)
-        dt = (time.time() - t0) / reps
+    fn, compile_s = compiled(run, state, key)
+    dt, (state, key) = timed_calls(fn, (state, key), reps, lock, carry=lambda out: out)
     return {"task": task, "batch": batch, "xla_flags": os.environ.get("XLA_FLAGS", ""), "config": overrides, "physics_only": physics_only,
             "steps_per_call": T, "compile_s": round(compile_s, 1), "s_per_call": round(dt, 4),
             "env_steps_per_s": round(batch * T / dt), "physics_errors_in_last_state":
@@ -101,16 +93,8 @@ def interaction_test_cost(task, candidates, k, overrides, store=4096, reps=3, lo
 
     idx = jax.random.randint(jax.random.PRNGKey(3), (candidates,), 0, store)
     goals = stored.obs["achieved_goal"][idx[::-1]]
-    t0 = time.time()
-    fn = jax.jit(test).lower(stored, idx, goals).compile()
-    compile_s = time.time() - t0
-    with exclusive(lock):
-        jax.block_until_ready(fn(stored, idx, goals))
-        t0 = time.time()
-        for _ in range(reps):
-            r = fn(stored, idx, goals)
-        jax.block_until_ready(r)
-        dt = (time.time() - t0) / reps
+    fn, compile_s = compiled(test, stored, idx, goals)
+    dt, _ = timed_calls(fn, (stored, idx, goals), reps, lock)
     sim_bytes = sum(x.nbytes for x in jax.tree.leaves(stored.sim)) / store
     return {"task": task, "candidates": candidates, "k": k, "config": overrides, "compile_s": round(compile_s, 1),
             "s_per_batch": round(dt, 4), "us_per_candidate": round(dt / candidates * 1e6, 2),
@@ -141,16 +125,9 @@ def stage_costs(task, batch, overrides, reps=20, lock=None):
     with jax.default_matmul_precision("highest"):
         if batch:
             d = jax.tree.map(lambda x: jnp.broadcast_to(x, (batch,) + x.shape) if isinstance(x, jax.Array) else x, d)
-        for name, fn in stages:
-            f = jax.jit(jax.vmap(fn) if batch else fn).lower(d).compile()
-            with exclusive(lock):
-                nxt = jax.block_until_ready(f(d))
-                t0 = time.time()
-                for _ in range(reps):
-                    r = f(d)
-                jax.block_until_ready(r)
-                out[name] = (time.time() - t0) / reps
-            d = nxt
+        for name, fn in stages:  # each stage runs on the previous stage's output
+            f, _ = compiled(jax.vmap(fn) if batch else fn, d)
+            out[name], d = timed_calls(f, (d,), reps, lock)
     total = sum(out.values())
     return {"task": task, "batch": batch, "config": overrides, "s_per_call": {k: round(v, 6) for k, v in out.items()},
             "share": {k: round(v / total, 3) for k, v in out.items()},

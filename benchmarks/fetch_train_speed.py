@@ -21,7 +21,7 @@ from pathlib import Path
 
 import jax
 
-from benchmarks.gpu_lock import exclusive
+from benchmarks.timing import compiled, timed_calls
 from experiments import fetch_common as fc
 from hid_jax import runs
 
@@ -38,6 +38,7 @@ def parse_groups(text: str):
 
 
 def time_chunk(task, method_name, exp, overrides, seeds, reps, lock):
+    """Best of ``reps`` timed chunks (after a warm-up chunk; the runner state carries on)."""
     methods = {**fc.TABLE1_METHODS, **fc.REACH_METHODS}
     method = methods[method_name]
     config = dataclasses.replace(fc.method_config(method, exp), **overrides)
@@ -45,19 +46,8 @@ def time_chunk(task, method_name, exp, overrides, seeds, reps, lock):
     trainer = fc.family_module(method.family).make_train(env, config)
     keys = jax.random.split(jax.random.key(0), seeds)
     runner = jax.jit(jax.vmap(trainer.init))(keys)
-    t0 = time.time()
-    chunk = jax.jit(jax.vmap(trainer.chunk)).lower(runner).compile()
-    compile_s = time.time() - t0
-    with exclusive(lock):
-        runner, m = chunk(runner)
-        jax.block_until_ready(m)
-        times = []
-        for _ in range(reps):
-            t0 = time.time()
-            runner, m = chunk(runner)
-            jax.block_until_ready(m)
-            times.append(time.time() - t0)
-    per_chunk = min(times)
+    chunk, compile_s = compiled(jax.vmap(trainer.chunk), runner)
+    per_chunk, (_, m) = timed_calls(chunk, (runner,), reps, lock, carry=lambda out: out[:1], best=True)
     steps = config.eval_every * config.num_envs * fc.EPISODE_LENGTH * seeds
     return {"task": task, "method": method_name, "overrides": overrides, "seeds": seeds,
             "num_envs": config.num_envs, "updates_per_iteration": getattr(config, "updates_per_iteration", None),

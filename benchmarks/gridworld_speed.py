@@ -25,13 +25,12 @@ import envs
 from experiments.gridworld import GridWorldExperiment, method_config
 from hid_jax import runs
 from hid_jax.discrete import make_train
-from benchmarks.gpu_lock import exclusive
-
-LOCK = None  # set by --gpu-lock
+from benchmarks.timing import compiled, timed_calls
 
 
-def time_vin(env, conv, seeds, batch=32, repeats=50):
-    """Seconds per VIN gradient step (forward + backward), seeds vmapped, inside one jitted scan."""
+def time_vin(env, conv, seeds, batch=32, repeats=50, lock=None):
+    """Seconds per VIN gradient step (forward + backward), seeds vmapped: one call of a jitted scan
+    of ``repeats`` steps, timed after a warm-up call, divided by ``repeats``."""
     from hid_jax.networks import VIN
 
     net = VIN(conv=conv)
@@ -44,16 +43,14 @@ def time_vin(env, conv, seeds, batch=32, repeats=50):
             return jax.tree.map(lambda a, b: a - 1e-6 * b, p, g), None
         return jax.lax.scan(one, params, None, length=repeats)[0]
 
-    f = jax.jit(steps).lower(params).compile()
-    with exclusive(LOCK):
-        jax.block_until_ready(f(params))
-        t0 = time.time()
-        jax.block_until_ready(f(params))
-        dt = time.time() - t0
+    f, _ = compiled(steps, params)
+    dt, _ = timed_calls(f, (params,), 1, lock)
     return {"vin_grad_step_s": dt / repeats, "conv": conv, "seeds": seeds, "batch": batch}
 
 
-def time_method(env, name, exp, conv, seeds, eval_states, budget, overrides=None):
+def time_method(env, name, exp, conv, seeds, eval_states, budget, overrides=None, lock=None):
+    """Seconds per training iteration: the best of 2 timed chunks of ``exp.eval_every`` iterations
+    (after a warm-up chunk; the runner state carries on), divided by ``eval_every``."""
     import dataclasses
 
     config = dataclasses.replace(method_config(name, exp), vin_conv=conv, num_iterations=exp.eval_every,
@@ -61,19 +58,9 @@ def time_method(env, name, exp, conv, seeds, eval_states, budget, overrides=None
     trainer = make_train(env, config, eval_states, budget, int(jnp.max(budget)))
     keys = jax.random.split(jax.random.key(0), seeds)
     runner = jax.jit(jax.vmap(trainer.init))(keys)
-    t0 = time.time()
-    chunk = jax.jit(jax.vmap(trainer.chunk)).lower(runner).compile()
-    compile_s = time.time() - t0
-    with exclusive(LOCK):
-        runner, m = chunk(runner)
-        jax.block_until_ready(m)
-        times = []
-        for _ in range(2):
-            t0 = time.time()
-            runner, m = chunk(runner)
-            jax.block_until_ready(m)
-            times.append(time.time() - t0)
-    per_iter = min(times) / config.eval_every
+    chunk, compile_s = compiled(jax.vmap(trainer.chunk), runner)
+    best, (_, m) = timed_calls(chunk, (runner,), 2, lock, carry=lambda out: out[:1], best=True)
+    per_iter = best / config.eval_every
     return {"method": name, "conv": conv, "seeds": seeds, "overrides": overrides or {}, "compile_s": compile_s, "s_per_iteration": per_iter,
             "projected_500_episodes_s": per_iter * 500, "eval_success": float(jnp.mean(m["eval_success"]))}
 
@@ -90,8 +77,6 @@ def main():
     p.add_argument("--out", default="")
     p.add_argument("--gpu-lock", default="", help="flock file serialising GPU timings of parallel processes")
     a = p.parse_args()
-    global LOCK
-    LOCK = a.gpu_lock
     env = envs.make("GridWorld")
     rows = []
 
@@ -102,7 +87,7 @@ def main():
                 "date": time.strftime("%Y-%m-%d"), "rows": rows})
 
     for conv in a.convs.split(","):
-        rows.append(time_vin(env, conv, a.seeds))
+        rows.append(time_vin(env, conv, a.seeds, lock=a.gpu_lock))
         print(json.dumps(rows[-1]), flush=True)
         save()
     if a.vin_only:
@@ -115,7 +100,7 @@ def main():
     for name in a.methods.replace("_", " ").split(","):
         for conv in a.convs.split(","):
             for overrides in variants:
-                rows.append(time_method(env, name, exp, conv, a.seeds, ev, budget, overrides))
+                rows.append(time_method(env, name, exp, conv, a.seeds, ev, budget, overrides, a.gpu_lock))
                 print(json.dumps(rows[-1]), flush=True)
                 save()
 

@@ -146,7 +146,8 @@ def main(argv=None) -> dict:
 
 
 def print_table(summary: dict) -> None:
-    refs = {m: v for fig in FIGURES.values() for m, v in fig.get("reference", {}).items()}
+    refs = {m: v for fig in FIGURES.values() if fig["metric"] == "eval_success"  # not Fig 3c's accuracy
+            for m, v in fig.get("reference", {}).items()}
     print(f"{'method':28s} {'success':>16s} {'paper':>6s} {'TEST acc':>8s} {'K':>4s} {'wall s':>7s}")
     for name, r in summary["methods"].items():
         acc = f"{r['test_accuracy']:.3f}" if "test_accuracy" in r else "-"

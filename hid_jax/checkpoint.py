@@ -17,6 +17,13 @@ by ``kill -9`` is never read back) and only the last ``keep`` are kept.  Resumin
 checks the fingerprint first: another config, env or seed set, a missing folder or
 an unreadable checkpoint raise :class:`CheckpointError`, which the experiment CLIs
 turn into exit code 2 -- never a silent fresh start.
+
+Several processes (``jax.distributed``, tests/test_multihost.py): every process calls
+:func:`hid_jax.training.run` with the same ``Checkpointing``, and ``directory`` must be
+storage that all of them see (a shared filesystem; on one machine any local path).
+Process 0 alone writes ``config.json``, then all processes meet at a barrier; orbax saves
+collectively (each process writes the shards of the sharded buffers it holds) and every
+process restores its own shards.
 """
 
 from __future__ import annotations
@@ -214,6 +221,7 @@ class Manager:
         self.spec, self.fingerprint, self._digest = spec, fingerprint, _digest(comparable(fingerprint))
         self.directory = Path(spec.directory).absolute()
         self.num_chunks = fingerprint["num_chunks"]
+        primary = jax.process_index() == 0  # one writer of config.json (two would race on its temp file)
         if spec.resume:
             if not self.directory.is_dir():
                 raise CheckpointError(f"nothing to resume: {self.directory} does not exist")
@@ -229,7 +237,7 @@ class Manager:
             if latest > self.num_chunks:
                 raise CheckpointError(f"the checkpoint in {self.directory} is at chunk {latest}, beyond this "
                                       f"run's {self.num_chunks} chunks")
-            if saved != fingerprint:  # a longer budget: record it
+            if saved != fingerprint and primary:  # a longer budget: record it
                 from hid_jax.runs import write_json
 
                 write_json(self.directory / FINGERPRINT_FILE, fingerprint)
@@ -239,9 +247,14 @@ class Manager:
                 raise CheckpointError(f"{self.directory} already holds checkpoints (latest: chunk {existing}); "
                                       f"resume it or start in another folder")
             self.directory.mkdir(parents=True, exist_ok=True)
-            from hid_jax.runs import write_json
+            if primary:
+                from hid_jax.runs import write_json
 
-            write_json(self.directory / FINGERPRINT_FILE, fingerprint)
+                write_json(self.directory / FINGERPRINT_FILE, fingerprint)
+        if jax.process_count() > 1:  # every process has checked the folder, config.json is written
+            from jax.experimental import multihost_utils
+
+            multihost_utils.sync_global_devices("hid_jax.checkpoint.Manager")
         options = ocp.CheckpointManagerOptions(max_to_keep=spec.keep, create=True, cleanup_tmp_directories=True,
                                                enable_async_checkpointing=spec.async_save)
         self._ocp = ocp
@@ -275,7 +288,7 @@ class Manager:
 
         ``shardings`` (a pytree like the runner, e.g. :func:`hid_jax.parallel.runner_shardings`)
         and ``metric_sharding`` place the restored arrays as a fresh run places them (orbax
-        reads each shard where it lives); without them everything goes to the first device.
+        reads each shard where it lives); without them everything goes to this process's first device.
         """
         step = latest_step(self.directory) if step is None else step
         where = self.directory / str(step)
@@ -291,7 +304,7 @@ class Manager:
             raise CheckpointError(f"checkpoint {where} is at chunk {step}, outside 1..{self.num_chunks}")
         key_leaves = {int(i): impl for i, impl in meta.get("key_leaves", {}).items()}
 
-        device = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+        device = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
         placed = shardings is not None
 
         def target(x, sharding=device):

@@ -74,9 +74,11 @@ def build_parser(cls: Type[T], presets: Mapping[str, Mapping[str, Any]], descrip
         default = field.default if field.default is not dataclasses.MISSING else field.default_factory()
         by_preset = ", ".join(f"{p}={_show(v[field.name])}" for p, v in presets.items() if field.name in v)
         help_text = (field.metadata.get("help", "") + (f" [presets: {by_preset}]" if by_preset else "")).strip()
+        # A bool option alone means true (``--overwrite``); it also takes a value (``--overwrite false``).
+        flag = dict(nargs="?", const=True) if hints[field.name] is bool else {}
         parser.add_argument(
             "--" + field.name.replace("_", "-"), dest=field.name, type=_converter(hints[field.name]),
-            default=argparse.SUPPRESS, help=f"{help_text} (default: {_show(default)})",
+            default=argparse.SUPPRESS, help=f"{help_text} (default: {_show(default)})", **flag,
         )
     return parser
 

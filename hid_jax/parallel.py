@@ -38,6 +38,26 @@ traces and runs the chunk); elsewhere -- a plain ``jax.jit`` of ``trainer.chunk`
 Every sharded size must divide by the device count (``num_envs``, the sampled batch
 sizes, the buffer capacities); otherwise :class:`ValueError` names both numbers,
 raised while tracing, before anything compiles.
+
+Several hosts (or several processes on one machine): start one process per host with the
+same code, config and seed, and call :func:`initialize_distributed` in each before
+anything touches a device::
+
+    JAX_COORDINATOR_ADDRESS=host0:1234 JAX_NUM_PROCESSES=2 JAX_PROCESS_ID=0 python train.py  # host 0
+    JAX_COORDINATOR_ADDRESS=host0:1234 JAX_NUM_PROCESSES=2 JAX_PROCESS_ID=1 python train.py  # host 1
+
+(or ``HID_JAX_DISTRIBUTED=auto`` where JAX detects the cluster: SLURM, Open MPI).
+:func:`make_mesh` then spans every device of every process and ``training.run`` is the
+same call in every process (one program, SPMD): the batch axis crosses the hosts, so the
+envs and buffers are split over all devices and the gradient all-reduce crosses the
+network (on CPU through gloo, this JAX's default for cross-process CPU collectives).
+Host values entering a run (the seed keys) go through :func:`put`, which places them on
+devices of other processes too and checks that every process passed the same value.
+The returned runner holds global arrays whose buffers are spread over the processes:
+:func:`fetch` (a collective) turns any of it into whole numpy arrays; metrics are
+replicated and readable in every process.  Checkpoints need a directory that every
+process sees (:mod:`hid_jax.checkpoint`).  tests/test_multihost.py runs 2 CPU processes
+x 2 devices and gets the result of 1 device in 1 process.
 """
 
 from __future__ import annotations
@@ -137,6 +157,73 @@ def runner_shardings(abstract_runner: Any, mesh: Mesh, leading_axes: int = 1) ->
                             **{f: rep for f in _other_fields(node)})
 
     return jax.tree_util.tree_map_with_path(place, abstract_runner, is_leaf=is_buffer)
+
+
+def put(tree: Any, shardings: Any) -> Any:
+    """``jax.device_put(tree, shardings)`` that also works when the shardings span other processes' devices.
+
+    One device, several local devices and several processes take this one path.  A leaf that
+    already lives on the mesh (a ``jit`` output) is resharded in place.  Any other leaf -- numpy,
+    an array on this process's devices, a PRNG key array -- is a *host value*: it must be the
+    same in every process (seed keys from the same seed), and each process fills only its own
+    shards from its copy (``jax.make_array_from_callback``), since a plain ``device_put`` cannot
+    place data on devices of another process.  With several processes the host values are
+    first compared across processes (``multihost_utils.assert_equal``, one small all-gather),
+    so seeds that differ between hosts raise ValueError instead of training divergent copies.
+    """
+    leaves, treedef = jax.tree_util.tree_flatten(tree)
+    targets = treedef.flatten_up_to(shardings) if not isinstance(shardings, jax.sharding.Sharding) \
+        else [shardings] * len(leaves)
+    on_mesh = lambda x: isinstance(x, jax.Array) and not x.is_fully_addressable
+    if jax.process_count() > 1:
+        host = [_key_data(x) for x in leaves if not on_mesh(x)]
+        if host:
+            from jax.experimental import multihost_utils
+
+            try:
+                multihost_utils.assert_equal(host, "hid_jax.parallel.put")
+            except AssertionError as err:
+                raise ValueError("parallel.put: a host value (e.g. the seed keys) differs between processes; "
+                                 "every process must pass the same value") from err
+
+    def one(x, sharding):
+        if _is_key(x) and not sharding.is_fully_addressable:  # device_put moves key arrays only locally
+            return jax.random.wrap_key_data(one(jax.random.key_data(x), sharding), impl=jax.random.key_impl(x))
+        if on_mesh(x) or sharding.is_fully_addressable:
+            return jax.device_put(x, sharding)
+        data = np.asarray(x)
+        return jax.make_array_from_callback(data.shape, sharding, lambda index: data[index])
+
+    return treedef.unflatten([one(x, s) for x, s in zip(leaves, targets)])
+
+
+def fetch(tree: Any) -> Any:
+    """The whole value of every leaf as numpy, in every process (PRNG keys as their raw data).
+
+    Replicated leaves are read from a local copy; leaves sharded over several processes are
+    gathered (``multihost_utils.process_allgather``, a collective: every process must call
+    this together).  With one process it is ``np.asarray``.  For tests and tools, not for the
+    training loop (which never fetches a buffer).
+    """
+    def one(x):
+        x = _key_data(x)
+        if isinstance(x, jax.Array) and not x.is_fully_addressable:
+            if x.is_fully_replicated:
+                return np.asarray(x.addressable_data(0))
+            from jax.experimental import multihost_utils
+
+            return np.asarray(multihost_utils.process_allgather(x, tiled=True))
+        return np.asarray(x)
+
+    return jax.tree.map(one, tree)
+
+
+def _is_key(x) -> bool:
+    return hasattr(x, "dtype") and jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key)
+
+
+def _key_data(x):
+    return jax.random.key_data(x) if _is_key(x) else x
 
 
 def _other_fields(node) -> Sequence[str]:

@@ -191,20 +191,22 @@ def run(trainer: Trainer, keys: jax.Array, on_chunk: Optional[Callable[[int, Dic
     over ``devices``; default every device (of every process after
     :func:`hid_jax.parallel.initialize_distributed`).  Environments and buffers are split
     along the batch axis, parameters replicated; see :mod:`hid_jax.parallel`.  Sizes that do
-    not divide over the devices raise ValueError before anything compiles.
+    not divide over the devices raise ValueError before anything compiles.  With several
+    processes every process makes this same call with the same ``keys`` (checked: ValueError
+    otherwise); the returned buffers then span the processes (:func:`hid_jax.parallel.fetch`).
     """
     if mesh is not None and devices is not None:
         raise ValueError("run: give mesh or devices, not both")
     mesh = parallel.make_mesh(devices) if mesh is None else mesh
     init, chunk = _jitted(trainer, mesh)
-    keys = jax.device_put(keys, parallel.replicated(mesh))
+    keys = parallel.put(keys, parallel.replicated(mesh))  # the same seed keys in every process
     abstract = jax.eval_shape(init, keys)  # traced, not compiled: capacities checked, a refused resume costs no compile
     with jax.set_mesh(mesh):
         abstract_metrics = jax.eval_shape(chunk, abstract)[1]  # the batch sizes are checked here, before compiling
     shardings = parallel.runner_shardings(abstract, mesh)
     # init's outputs may name a replicated leaf P(None) where the chunk's say P(): equal placements,
-    # unequal jit cache keys.  One device_put gives every runner (fresh, restored) the chunk's.
-    fresh = lambda: jax.device_put(init(keys), shardings)
+    # unequal jit cache keys.  One parallel.put gives every runner (fresh, restored) the chunk's.
+    fresh = lambda: parallel.put(init(keys), shardings)
     manager = None
     if checkpoint is None:
         runner, start, history = fresh(), 0, []
@@ -216,7 +218,7 @@ def run(trainer: Trainer, keys: jax.Array, on_chunk: Optional[Callable[[int, Dic
             try:
                 runner, start, history = manager.restore(abstract, abstract_metrics, shardings=shardings,
                                                          metric_sharding=parallel.replicated(mesh))
-                runner = jax.device_put(runner, shardings)  # as fresh() does: the same jit cache entry
+                runner = parallel.put(runner, shardings)  # as fresh() does: the same jit cache entry
             except BaseException:
                 manager.close()
                 raise

@@ -14,6 +14,9 @@ if ls .whl/*.whl >/dev/null 2>&1; then
 else
   export PYTHONPATH=$PWD
 fi
+if ls .gl/*.deb >/dev/null 2>&1; then  # carried EGL/Vulkan loaders for offscreen rendering (device README)
+  for f in .gl/*.deb; do dpkg -x "$f" /; done; ldconfig
+fi
 lim() { local s=$1; shift; echo "=== [$s s] $*"; timeout "$s" "$@" 2>&1 | grep -v -i warning | tail -60; }
 # Parallel jobs: each "name|env-assignments|module args" line runs at once (the XLA compiles
 # overlap on the CPU cores); GPU timings are serialised through benchmarks.gpu_lock.
@@ -79,10 +82,10 @@ JOBS
       # FetchPush PEHID (+DDPG+HER, joint): fetch_train runs it to the end (time to 0.9 in its
       # summary); fetch_parts times one chunk and its parts, one process per variant.
       # FETCH_OPTS: experiment options, e.g. "--num-envs 512 --steps 5120000 ...".
-      opts="${FETCH_OPTS:---num-envs 256 --steps 2560000 --eval-every 5 --updates-per-iteration 100 --batch-size 4096}"
+      opts="${FETCH_OPTS:---num-envs 256 --steps 1280000 --eval-every 10 --updates-per-iteration 200 --batch-size 4096}"
       if [ "$part" = fetch_train ]; then
         lim 570 python3 -m experiments.fetch_push --preset paper --methods PEHID --seeds 1 $opts \
-          --checkpoint-every 1000 --overwrite --out /tmp/fetch_push
+          --checkpoint-every 1000 --overwrite true --out /tmp/fetch_push
         tar czf "$out/fetch_push.tgz" --exclude=checkpoints -C /tmp fetch_push
       else
         kv=$(python3 -c "import sys;a=sys.argv[1].split();print(';'.join(a[i][2:].replace('-','_')+'='+a[i+1] for i in range(0,len(a),2)))" "$opts")
@@ -95,6 +98,8 @@ no_relabel||$sp --no-base --variants updates_per_iteration=1;k_max=1;her_prob=0.
 JOBS
         python3 -m benchmarks.merge_results "$out/fetch_train_parts.json" /tmp/par/*.json
       fi ;;
+    render_check)
+      MUJOCO_GL=egl lim 240 python3 -m benchmarks.fetch_render_check --out "$out/fetch_frames.png" ;;
     *) echo "unknown part $part"; exit 2 ;;
   esac
 done

@@ -32,6 +32,10 @@ def test_cli_presets_and_overrides():
     assert parse_config(Toy, PRESETS, ["--preset", "quick"]) == Toy(steps=3, name="q")
     assert parse_config(Toy, PRESETS, ["--preset", "quick", "--steps", "7", "--flag", "true", "--sizes", "4,5"]) == \
         Toy(steps=7, name="q", flag=True, sizes=(4, 5))
+    # a bool option alone means true, and still takes an explicit value
+    assert parse_config(Toy, PRESETS, ["--flag"]) == Toy(flag=True)
+    assert parse_config(Toy, PRESETS, ["--flag", "--steps", "4"]) == Toy(flag=True, steps=4)
+    assert parse_config(Toy, PRESETS, ["--flag", "off"]) == Toy(flag=False)
 
 
 @pytest.mark.parametrize("argv, word", [(["--steps", "0"], "--steps"), (["--steps", "x"], "--steps"),
