@@ -102,6 +102,7 @@ def method_config(name: str, exp: BitFlipExperiment) -> DiscreteConfig:
 
 
 def main(argv=None) -> dict:
+    common.join_processes()  # several processes of one run (JAX_COORDINATOR_ADDRESS ...); else nothing
     exp = parse_config(BitFlipExperiment, PRESETS, argv, description=__doc__, prog="python -m experiments.bitflip")
     run_dir = runs.prepare_run_dir(exp.out, exp.overwrite, resume=bool(exp.resume))
     runs.save_config(run_dir, exp)
@@ -114,12 +115,12 @@ def main(argv=None) -> dict:
                                      run_dir=run_dir, **exp.checkpointing())
     summary = common.write_outputs(run_dir, "bitflip", exp, results, time.time() - start, FIGURES)
     refs = FIGURES["Fig 1a: HER + inverse dynamics"]["reference"]
-    print(f"{'method':16s} {'return(last100)':>18s} {'paper':>7s} {'eval success':>16s} {'wall s':>7s}")
+    runs.say(f"{'method':16s} {'return(last100)':>18s} {'paper':>7s} {'eval success':>16s} {'wall s':>7s}")
     for name, r in summary["methods"].items():
         paper = f"{refs[name]:.2f}" if name in refs else "-"
-        print(f"{name:16s} {r['return_last100_mean']:9.2f} +- {r['return_last100_std']:5.2f} {paper:>7s} "
-              f"{r['success_mean']:8.3f} +- {r['success_std']:.3f} {r['wall_clock_s']:7.1f}")
-    print(f"results in {run_dir}")
+        runs.say(f"{name:16s} {r['return_last100_mean']:9.2f} +- {r['return_last100_std']:5.2f} {paper:>7s} "
+                 f"{r['success_mean']:8.3f} +- {r['success_std']:.3f} {r['wall_clock_s']:7.1f}")
+    runs.say(f"results in {run_dir}")
     return summary
 
 

@@ -7,6 +7,13 @@ parallel and returns per-method results in the ``summary.json`` schema.  The
 trainer comes from a per-method factory (default: :func:`hid_jax.discrete.make_train`),
 so the discrete scripts, the DDPG-family and the PPO-family Fetch scripts share
 this code; every trainer's ``chunk`` returns ``{"train": {...}, "eval_success"}``.
+
+Several processes of one run: every experiment's ``main`` first calls
+:func:`join_processes`, which joins a ``jax.distributed`` run described by
+``JAX_COORDINATOR_ADDRESS`` / ``JAX_NUM_PROCESSES`` / ``JAX_PROCESS_ID`` (or
+``HID_JAX_DISTRIBUTED=auto``) and does nothing otherwise.  Every process then parses the
+same options, trains the same methods over one mesh of all their devices and computes the
+same results; process 0 alone writes the run folder and prints (:mod:`hid_jax.runs`).
 """
 
 from __future__ import annotations
@@ -21,6 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from hid_jax import checkpoint, cli, runs
+from hid_jax import parallel as parallelism  # run_methods has an argument named parallel
 from hid_jax.cli import field
 from hid_jax.discrete import DiscreteConfig, make_train, run
 
@@ -49,6 +57,18 @@ class ExperimentConfig:
         """The checkpoint options of :func:`run_methods`."""
         return dict(resume=bool(self.resume), checkpoint_every=self.checkpoint_every,
                     keep_checkpoints=self.keep_checkpoints, tensorboard=self.tensorboard)
+
+
+def join_processes() -> bool:
+    """Join the multi-process run the environment describes, if any (:func:`hid_jax.parallel.initialize_distributed`).
+
+    Call it first in an experiment's ``main``, before anything touches a device.  A no-op in a
+    single process and when this process has joined already (``main`` called again); returns
+    whether this process is part of a multi-process run.
+    """
+    if not jax.distributed.is_initialized():
+        parallelism.initialize_distributed()
+    return jax.distributed.is_initialized()
 
 
 def select_methods(requested: str, methods: Mapping[str, Any], figures: Mapping[str, Sequence[str]]) -> list:
@@ -106,8 +126,18 @@ def run_methods(env, method_configs: Mapping[str, Any], seeds: int, seed: int,
     ``run_dir/metrics.jsonl`` / ``.csv``; ``resume`` continues every method from its
     latest checkpoint (a method never checkpointed starts afresh), refusing one made with
     another config, env or evaluation set (``eval_fingerprint``, default the eval states).
+
+    With several processes (:func:`join_processes`) every process makes this call and trains
+    over one mesh of all their devices; methods then train one after another whatever
+    ``parallel`` says (each process must issue the same collectives in the same order), and
+    only the primary process writes ``run_dir`` and shows progress.
     """
     from concurrent.futures import ThreadPoolExecutor
+
+    if jax.process_count() > 1 and parallel > 1:
+        runs.say(f"{jax.process_count()} processes: the methods train one at a time "
+                 f"(--parallel-methods {parallel} needs one process)", flush=True)
+        parallel = 1
 
     if make_trainer is None:
         make_trainer = lambda name, config: make_train(env, config, eval_states, eval_budget, eval_steps)
@@ -139,6 +169,7 @@ def run_methods(env, method_configs: Mapping[str, Any], seeds: int, seed: int,
             chunk_times: list = []
 
             def on_chunk(i, metrics):
+                metrics = parallelism.fetch(metrics)  # replicated: host numpy in every process
                 if log is not None:
                     log.append(i, metrics)
                 # After the chunk's metrics reached the host; a resumed run counts from its own start.
@@ -146,13 +177,13 @@ def run_methods(env, method_configs: Mapping[str, Any], seeds: int, seed: int,
                 progress.advance(status(name, config, i, metrics), description=name)
 
             _, metrics = run(trainer, keys, on_chunk, checkpoint=spec)
-            jax.block_until_ready(metrics)
+            metrics = parallelism.fetch(jax.block_until_ready(metrics))
             wall = log.wall_s if log is not None else time.time() - start
             result = summarise(env, config, metrics, wall, seeds, per_iteration)
             # Wall-clock at each evaluation run in this process (the first includes compiling):
             # time-to-success curves; chunks restored from a checkpoint have no entry here.
             result["curves"]["wall_clock_s"] = [float("nan")] * start_chunk + chunk_times
-            if run_dir is not None:
+            if run_dir is not None and runs.is_primary():
                 (run_dir / "methods").mkdir(exist_ok=True)
                 runs.write_json(run_dir / "methods" / (name.replace(" ", "_").replace("/", "_") + ".json"), result)
             return name, result
@@ -249,7 +280,8 @@ def write_outputs(run_dir: Path, experiment: str, config: Any, results: Dict[str
     ``figures``: title -> {"file", "methods", "metric" ("eval_success" | "train_return" |
     "train_success" | "test_accuracy" | "test_recall"), "reference" (method -> paper value),
     "smooth", "x" ("episodes", the default, or "env_steps")}.  ``extra`` goes into
-    summary.json beside the schema's keys.
+    summary.json beside the schema's keys.  Every process returns the summary; the primary
+    process alone writes the files.
     """
     methods = {name: {k: v for k, v in r.items() if k != "curves"} for name, r in results.items()}
     curves_out: Dict[str, Any] = {}
@@ -280,8 +312,10 @@ def write_outputs(run_dir: Path, experiment: str, config: Any, results: Dict[str
                   "train_success": "training success rate", "test_accuracy": "TEST accuracy",
                   "test_recall": "TEST recall"}[fig["metric"]]
         xlabel = {"episodes": "episodes", "env_steps": "env steps per seed"}[x_axis]
-        runs.plot_curves(run_dir / fig["file"], title, xlabel, ylabel, lines, fig.get("reference"))
-    runs.write_json(run_dir / "curves.json", curves_out)
+        if runs.is_primary():
+            runs.plot_curves(run_dir / fig["file"], title, xlabel, ylabel, lines, fig.get("reference"))
+    if runs.is_primary():
+        runs.write_json(run_dir / "curves.json", curves_out)
     return runs.write_summary(run_dir, experiment, config, methods, wall_clock_s, extra)
 
 

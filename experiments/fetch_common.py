@@ -315,6 +315,7 @@ def main(task: str, experiment: str, methods: Mapping[str, Method], figure_keys:
          paper: Mapping[str, Any], argv: Optional[Sequence[str]], doc: str,
          config_class: type = FetchExperiment) -> dict:
     """Parse the options (exit 2 on bad ones, before compiling), train, write the run folder, print the table."""
+    common.join_processes()  # several processes of one run (JAX_COORDINATOR_ADDRESS ...); else nothing
     backend = jax.default_backend()
     description = (doc + f"\nDefault preset: 'quick' on a CPU-only JAX backend, 'paper' on a GPU "
                          f"(chosen by jax.default_backend(); here: {backend}).\n")
@@ -338,11 +339,11 @@ def main(task: str, experiment: str, methods: Mapping[str, Method], figure_keys:
     names = select(exp, methods, figure_keys)
     env = make_env(task, exp.batching)
     configs = {n: method_config(methods[n], exp) for n in names}
-    print(f"{experiment}: {', '.join(names)}; {exp.seeds} seeds x {_k(exp.steps)} env steps "
-          f"({exp.iterations} iterations of {exp.num_envs} episodes) on {runs.device_description()}", flush=True)
+    runs.say(f"{experiment}: {', '.join(names)}; {exp.seeds} seeds x {_k(exp.steps)} env steps "
+             f"({exp.iterations} iterations of {exp.num_envs} episodes) on {runs.device_description()}", flush=True)
     if jax.default_backend() == "cpu":
-        print("compiling each method's training chunk first: minutes on a CPU, no progress meanwhile"
-              + (f"; reruns load it from {exp.compile_cache}" if exp.compile_cache else ""), flush=True)
+        runs.say("compiling each method's training chunk first: minutes on a CPU, no progress meanwhile"
+                 + (f"; reruns load it from {exp.compile_cache}" if exp.compile_cache else ""), flush=True)
     start = time.time()
     make_trainer = lambda name, config: family_module(methods[name].family).make_train(env, config)
     # The trainers draw their evaluation episodes from a fixed key: the set is fixed by the
@@ -383,9 +384,10 @@ def main(task: str, experiment: str, methods: Mapping[str, Method], figure_keys:
     figs = {t: (f if at_paper_budget else {k: v for k, v in f.items() if k != "reference"}) for t, f in figures.items()}
     summary = common.write_outputs(run_dir, experiment, exp, results, time.time() - start, figs,
                                    extra={"task": task, "table": rows, "paper_env_steps": PAPER_STEPS})
-    (run_dir / "results.md").write_text(heading + table)
-    print(table, end="")
-    print(f"results in {run_dir}")
+    if runs.is_primary():
+        (run_dir / "results.md").write_text(heading + table)
+    runs.say(table, end="")
+    runs.say(f"results in {run_dir}")
     return summary
 
 

@@ -125,6 +125,7 @@ def method_config(name: str, exp: GridWorldExperiment) -> DiscreteConfig:
 
 
 def main(argv=None) -> dict:
+    common.join_processes()  # several processes of one run (JAX_COORDINATOR_ADDRESS ...); else nothing
     exp = parse_config(GridWorldExperiment, PRESETS, argv, description=__doc__, prog="python -m experiments.gridworld")
     run_dir = runs.prepare_run_dir(exp.out, exp.overwrite, resume=bool(exp.resume))
     runs.save_config(run_dir, exp)
@@ -140,8 +141,9 @@ def main(argv=None) -> dict:
     # The paper's values are for 16x16 maps; don't draw them beside other sizes.
     figures = FIGURES if exp.size == 16 else {t: {k: v for k, v in f.items() if k != "reference"} for t, f in FIGURES.items()}
     summary = common.write_outputs(run_dir, "gridworld", exp, results, time.time() - start, figures)
-    print_table(summary)
-    print(f"results in {run_dir}")
+    if runs.is_primary():
+        print_table(summary)
+    runs.say(f"results in {run_dir}")
     return summary
 
 

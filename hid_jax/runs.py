@@ -15,6 +15,14 @@ While training it keeps::
 Exit codes of the experiment CLIs: 0 done; 2 bad options, a run folder that would be
 overwritten, or a missing / corrupt / incompatible checkpoint; 128 + signal (130 SIGINT,
 143 SIGTERM) stopped by a signal after saving a checkpoint.
+
+Several processes of one run (``jax.distributed``, :func:`hid_jax.parallel.initialize_distributed`):
+every process runs the same computation and checks the run folder, but only the primary
+process (:func:`is_primary`, process 0) creates, clears and writes it -- config.json, the
+metric logs, TensorBoard, methods/, summary.json, curves.json, plots -- and shows the
+progress display (:func:`say` prints from it alone); :func:`barrier` makes the others wait
+for it.  The folder must be storage that every process sees.  With one process all of
+this is the plain single-process behaviour.
 """
 
 from __future__ import annotations
@@ -49,40 +57,95 @@ def _refuse(message: str) -> None:
     raise RunDirExists(2)
 
 
+# ------------------------------------------------------------------ several processes
+
+def is_primary() -> bool:
+    """Whether this process writes the run folder and shows progress: process 0 (always true with one).
+
+    Call it after :func:`hid_jax.parallel.initialize_distributed` (it asks JAX for the process index).
+    """
+    return jax.process_index() == 0
+
+
+def barrier(name: str) -> None:
+    """With several processes, wait until every process got here (a no-op with one)."""
+    if jax.process_count() > 1:
+        from jax.experimental import multihost_utils
+
+        multihost_utils.sync_global_devices(name)
+
+
+def say(*args, **kwargs) -> None:
+    """``print`` from the primary process only (one copy of each message for a multi-process run)."""
+    if is_primary():
+        print(*args, **kwargs)
+
+
+def _agree(problem: Optional[str], what: str) -> Optional[str]:
+    """Every process's verdict on the run folder (None: usable) made one: refused if any process refuses.
+
+    With several processes this is a collective (one tiny all-gather), so no process acts on the
+    folder before all of them checked it, and all exit together; with one it returns ``problem``.
+    """
+    if jax.process_count() == 1:
+        return problem
+    from jax.experimental import multihost_utils
+
+    refused = np.asarray(multihost_utils.process_allgather(np.int32(problem is not None))).reshape(-1)
+    if problem is None and refused.any():
+        problem = f"{what}: process {', '.join(map(str, np.flatnonzero(refused)))} refused it (see its message)"
+    return problem
+
+
+def _run_dir_problem(path: Path, overwrite: bool, resume: bool) -> Optional[str]:
+    """Why ``path`` can't be used as asked (None: it can); reads, never writes."""
+    if overwrite and resume:
+        return "--overwrite and --resume exclude each other (overwrite starts afresh, resume continues)"
+    if resume:
+        from hid_jax import checkpoint
+
+        if not (path / CONFIG_FILE).is_file():
+            return f"cannot resume {path}: it is not a run folder (no {CONFIG_FILE})"
+        ckpts = path / CHECKPOINTS
+        if not ckpts.is_dir() or not any(checkpoint.latest_step(d) for d in ckpts.iterdir() if d.is_dir()):
+            return f"cannot resume {path}: it holds no checkpoint yet; start it again with --overwrite true"
+        return None
+    if path.exists() and any(path.iterdir()) and not overwrite:
+        return (f"run folder {path} already exists and is not empty; pass --overwrite true to start it "
+                f"afresh, --resume {path} to continue it, or choose another --out")
+    return None
+
+
 def prepare_run_dir(out: str, overwrite: bool, resume: bool = False) -> Path:
     """Create ``out`` for a fresh run, or check it for ``resume``; exit code 2 when it can't be used.
 
     Fresh: a non-empty folder is refused unless ``overwrite``, which first deletes its
     checkpoints and metric logs (the files this project writes there; nothing else).
     Resume: ``out`` must be a run folder (``config.json``) with at least one checkpoint.
+    Several processes: every process checks (and exits 2 if any of them refuses), then the
+    primary alone clears and creates the folder while the others wait at a barrier.
     """
     path = Path(out)
-    if overwrite and resume:
-        _refuse("--overwrite and --resume exclude each other (overwrite starts afresh, resume continues)")
+    problem = _agree(_run_dir_problem(path, overwrite, resume), f"run folder {path}")
+    if problem is not None:
+        _refuse(problem)
     if resume:
-        from hid_jax import checkpoint
-
-        if not (path / CONFIG_FILE).is_file():
-            _refuse(f"cannot resume {path}: it is not a run folder (no {CONFIG_FILE})")
-        ckpts = path / CHECKPOINTS
-        if not ckpts.is_dir() or not any(checkpoint.latest_step(d) for d in ckpts.iterdir() if d.is_dir()):
-            _refuse(f"cannot resume {path}: it holds no checkpoint yet; start it again with --overwrite true")
         return path
-    if path.exists() and any(path.iterdir()) and not overwrite:
-        _refuse(f"run folder {path} already exists and is not empty; pass --overwrite true to start it "
-                f"afresh, --resume {path} to continue it, or choose another --out")
-    if overwrite and path.is_dir():
-        for name in (CHECKPOINTS, "methods", "tb"):
-            shutil.rmtree(path / name, ignore_errors=True)
-        for name in (METRICS_JSONL, METRICS_CSV, CONFIG_FILE, "summary.json", "curves.json"):
-            (path / name).unlink(missing_ok=True)
-    path.mkdir(parents=True, exist_ok=True)
+    if is_primary():
+        if overwrite and path.is_dir():
+            for name in (CHECKPOINTS, "methods", "tb"):
+                shutil.rmtree(path / name, ignore_errors=True)
+            for name in (METRICS_JSONL, METRICS_CSV, CONFIG_FILE, "summary.json", "curves.json"):
+                (path / name).unlink(missing_ok=True)
+        path.mkdir(parents=True, exist_ok=True)
+    barrier("hid_jax.runs.prepare_run_dir")  # the folder is ready before any process uses it
     return path
 
 
 def save_config(run_dir: Path, config: Any) -> None:
-    """``RUN_DIR/config.json``: the experiment config, read back by ``--resume``."""
-    write_json(Path(run_dir) / CONFIG_FILE, config)
+    """``RUN_DIR/config.json``: the experiment config, read back by ``--resume`` (primary process only)."""
+    if is_primary():
+        write_json(Path(run_dir) / CONFIG_FILE, config)
 
 
 def load_config(run_dir: Path) -> Dict[str, Any]:
@@ -123,7 +186,8 @@ def exit_codes(run_dir: Optional[Path] = None):
 def device_description() -> str:
     devices = jax.devices()
     kinds = sorted({d.device_kind for d in devices})
-    return f"{len(devices)} x {', '.join(kinds)} ({devices[0].platform})"
+    processes = f" in {jax.process_count()} processes" if jax.process_count() > 1 else ""
+    return f"{len(devices)} x {', '.join(kinds)} ({devices[0].platform}){processes}"
 
 
 def to_jsonable(x: Any) -> Any:
@@ -159,7 +223,8 @@ def write_summary(run_dir: Path, experiment: str, config: Any, methods: Mapping[
     }
     if extra:
         summary.update(to_jsonable(extra))
-    write_json(run_dir / "summary.json", summary)
+    if is_primary():
+        write_json(run_dir / "summary.json", summary)
     return summary
 
 
@@ -194,19 +259,24 @@ def plot_curves(path: Path, title: str, xlabel: str, ylabel: str,
 
 
 class Progress:
-    """A rich progress bar with ETA and a live metric line; quiet when not a terminal."""
+    """A rich progress bar with ETA and a live metric line; plain lines when not a terminal.
+
+    Shown by the primary process only (:func:`is_primary`); the others keep count silently.
+    """
 
     def __init__(self, total: int, description: str):
         from rich.progress import BarColumn, MofNCompleteColumn, Progress as RichProgress, TextColumn, \
             TimeElapsedColumn, TimeRemainingColumn
 
+        shown = is_primary()
         self._progress = RichProgress(
             TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
             TimeElapsedColumn(), TextColumn("eta"), TimeRemainingColumn(), TextColumn("{task.fields[status]}"),
-            disable=not sys.stdout.isatty(),
+            disable=not (shown and sys.stdout.isatty()),
         )
         self._task = self._progress.add_task(description, total=total, status="")
-        self._plain = not sys.stdout.isatty()  # logs and CI: one plain line per update instead of a live bar
+        # logs and CI: one plain line per update instead of a live bar
+        self._plain = shown and not sys.stdout.isatty()
         self._done, self._total, self._start, self._skipped = 0, total, time.time(), 0
 
     def __enter__(self):
@@ -255,6 +325,7 @@ class MetricsLog:
     (``train_<name>``, e.g. ``train_return_mean`` / ``k_mean`` for the last K) and wall_s
     (training time of this method, carried over a resume).  Thread-safe: several methods
     may share one run folder.  ``tensorboard=True`` also writes scalars to RUN_DIR/tb/METHOD.
+    Only the primary process writes (:func:`is_primary`); the others compute the same lines.
     """
 
     def __init__(self, run_dir, method: str, episodes_per_chunk: int, env_steps_per_chunk: int,
@@ -262,13 +333,14 @@ class MetricsLog:
         self.run_dir, self.method = Path(run_dir), method
         self.episodes_per_chunk, self.env_steps_per_chunk = episodes_per_chunk, env_steps_per_chunk
         self._wall_offset, self._start = 0.0, time.time()
-        self._tb = None
+        self._tb, self._writes = None, is_primary()
         if tensorboard:
             try:
                 from tensorboardX import SummaryWriter
             except ImportError as err:
                 raise ValueError("--tensorboard needs the tensorboardX package (pip install tensorboardX)") from err
-            self._tb = SummaryWriter(str(self.run_dir / "tb" / safe_name(method)))
+            if self._writes:
+                self._tb = SummaryWriter(str(self.run_dir / "tb" / safe_name(method)))
 
     @property
     def wall_s(self) -> float:
@@ -300,6 +372,8 @@ class MetricsLog:
 
     def append(self, i: int, metrics: Mapping[str, Any]) -> Dict[str, Any]:
         rec = self.record(i, metrics)
+        if not self._writes:
+            return rec
         with _log_lock:
             jsonl, csv = self.run_dir / METRICS_JSONL, self.run_dir / METRICS_CSV
             with jsonl.open("a") as f:
@@ -325,7 +399,7 @@ class MetricsLog:
             mine = [r for r in keep if r.get("method") == self.method]
             self._wall_offset = float(mine[-1].get("wall_s", 0.0)) if mine else 0.0
             self._start = time.time()
-            if (self.run_dir / METRICS_JSONL).exists():
+            if self._writes and (self.run_dir / METRICS_JSONL).exists():
                 write_text(self.run_dir / METRICS_JSONL, "".join(json.dumps(r) + "\n" for r in keep))
                 write_text(self.run_dir / METRICS_CSV,
                            ",".join(CSV_COLUMNS) + "\n" + "".join(_csv_row(r) + "\n" for r in keep))

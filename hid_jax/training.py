@@ -27,6 +27,7 @@ from typing import Any, Callable, Dict, NamedTuple, Optional, Sequence, Tuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from hid_jax import parallel
 
@@ -101,6 +102,21 @@ def request_stop(signum: int = signal.SIGTERM) -> None:
 def stop_requested() -> Optional[int]:
     """The signal number of a pending stop request, or None."""
     return _stop_signum
+
+
+def _agreed_stop(signum: Optional[int]) -> Optional[int]:
+    """This process's stop request, made the same in every process of a multi-process run.
+
+    Each process catches its own signals, possibly in different chunks; saving is collective,
+    so all must stop after the same chunk: one tiny all-gather per chunk, and any process's
+    request stops them all (a no-op with one process).
+    """
+    if jax.process_count() == 1:
+        return signum
+    from jax.experimental import multihost_utils
+
+    asked = np.asarray(multihost_utils.process_allgather(np.int32(signum or 0))).reshape(-1)
+    return int(asked[asked > 0][0]) if (asked > 0).any() else None
 
 
 def clear_stop() -> None:
@@ -235,7 +251,7 @@ def run(trainer: Trainer, keys: jax.Array, on_chunk: Optional[Callable[[int, Dic
             if on_chunk is not None:
                 on_chunk(i, metrics)
             done = i + 1
-            signum = stop_requested()
+            signum = _agreed_stop(stop_requested())
             if manager is not None and (done % checkpoint.every == 0 or done == trainer.num_chunks
                                         or signum is not None):
                 manager.save(done, runner, history)

@@ -87,6 +87,7 @@ def test_two_processes_match_one(tmp_path):
         assert r["resume_bit_identical"], r["resume_mismatch"]  # 1 chunk, save, resume to 2 == 2 chunks
         assert r["resume_restored_buffer_leaves"] == r["buffer_leaves"]
         assert r["different_seeds_error"] and "differs between processes" in r["different_seeds_error"]
+        assert r["stopped"] == [1, True, 15]  # process 1's stop request stopped both after chunk 1, saved
     assert r0["checkpoint_files"] == r1["checkpoint_files"]  # both see one shared checkpoint folder
 
     # every process holds the same global result
@@ -197,6 +198,20 @@ def _worker(out: Path) -> None:
                                                if k in result["buffer_leaves"]}
     result["checkpoint_files"] = sorted(str(p.relative_to(out)) for p in (out / "ckpt").rglob("*")
                                         if p.parent.name in ("ckpt", "1", "2"))
+
+    # a stop requested in process 1 alone (as its own SIGTERM would) stops both after the same chunk
+    def stop_in_one(i, metrics):
+        if me == 1:
+            training.request_stop()
+
+    try:
+        training.run(trainer, keys, stop_in_one, mesh=mesh, checkpoint=checkpoint.Checkpointing(
+            out / "stop", fingerprint={"env": checkpoint.env_fingerprint(env)}))
+        result["stopped"] = None
+    except training.Interrupted as stop:
+        result["stopped"] = [stop.chunk, stop.saved, stop.signum]
+    finally:
+        training.clear_stop()
 
     # seed keys that differ between processes: a clear error, not two diverging copies
     try:

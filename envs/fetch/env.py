@@ -28,6 +28,7 @@ from mujoco.mjx._src import math as mjx_math
 from mujoco.mjx._src import support as mjx_support
 
 from envs.core import Box, EnvConfig, EnvSpec, GoalEnv, State
+from envs.fetch import kinematics as fk
 from envs.fetch import model as fm
 
 
@@ -37,8 +38,13 @@ class FetchConfig(EnvConfig):
 
     iterations / ls_iterations / substeps: MJX solver levers (see README for parity).
     weld_bias: add MuJoCo C's ``Jdot @ qvel`` term to the mocap weld (see ``physics_step``);
-        False runs plain ``mjx.step`` physics (the gripper then drifts 10-18 mm from
-        gymnasium-robotics over 50 random steps; measured in envs/fetch/README.md).
+        False runs plain ``mjx.step`` physics (its stages, with ``fast_kinematics``; the
+        gripper then drifts 10-18 mm from gymnasium-robotics over 50 random steps;
+        measured in envs/fetch/README.md).
+    fast_kinematics: use the Fetch-specialised forward kinematics (``envs/fetch/kinematics.py``,
+        the same outputs as ``mjx.kinematics`` to float32 rounding, faster) in the physics
+        step, the action's mocap target and the observation; False runs MJX's generic
+        ``mjx.kinematics`` / ``mjx.fwd_position`` (for checking).
     physics_limit: |qvel| above this (or any non-finite value) counts as exploded physics.
     """
 
@@ -47,6 +53,7 @@ class FetchConfig(EnvConfig):
     substeps: int = fm.PhysicsOptions.substeps
     palm_contact: bool = fm.PhysicsOptions.palm_contact
     weld_bias: bool = True
+    fast_kinematics: bool = True
     physics_limit: float = 1e3
 
     def validate(self) -> None:
@@ -56,7 +63,7 @@ class FetchConfig(EnvConfig):
                 raise ValueError(f"Fetch: {name} must be a positive int, got {v!r}")
         if self.substeps > 200:
             raise ValueError(f"Fetch: substeps must be <= 200, got {self.substeps!r}")
-        for name in ("palm_contact", "weld_bias"):
+        for name in ("palm_contact", "weld_bias", "fast_kinematics"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"Fetch: {name} must be a bool, got {getattr(self, name)!r}")
         if not isinstance(self.physics_limit, (int, float)) or not self.physics_limit > 0:
@@ -107,6 +114,13 @@ class FetchEnv(GoalEnv):
         self.mj_model = m
         self.mx = mjx.put_model(m)
         self._data0 = mjx.make_data(m)
+        assert m.nsensor == 0  # physics_step skips mjx.forward's (empty) sensor stages
+        if config.fast_kinematics:
+            self._kinematics = fk.make_kinematics(m)
+            self._fwd_position = fk.make_fwd_position(m, self.mx)
+        else:
+            self._kinematics = lambda d: mjx.kinematics(self.mx, d)
+            self._fwd_position = lambda d: mjx.fwd_position(self.mx, d)
         self._stale_kin = not task.block_gripper
         assert m.neq == 1 and m.eq_type[0] == mujoco.mjtEq.mjEQ_WELD
         assert int(m.eq_obj2id[0]) == self.fetch.ids["gripper_body"] and m.body_mocapid[m.eq_obj1id[0]] == 0
@@ -224,9 +238,8 @@ class FetchEnv(GoalEnv):
             return self._transition_impl(sim, action)
 
     def _transition_impl(self, sim: FetchSim, action: jax.Array) -> FetchSim:
-        m = self.mx
         kin = sim.kin_qpos if self._stale_kin else sim.qpos
-        dk = mjx.kinematics(m, self._data(kin, sim.qvel))
+        dk = self._kinematics(self._data(kin, sim.qvel))
         g = self.fetch.ids["gripper_body"]
         mocap_pos = dk.xpos[g] + action[:3] * fm.POS_ACTION_SCALE
         mocap_quat = dk.xquat[g] + jnp.array(fm.GRIPPER_QUAT_DELTA, jnp.float32)
@@ -257,14 +270,17 @@ class FetchEnv(GoalEnv):
         reference acceleration of the mocap weld; MJX 3.17 does not.  Without it the
         gripper lags the C engine by ~0.2 mm per env step (10 mm after 50 random steps
         of FetchReach).  The same stages as ``mjx.forward`` run here, in order, with
-        the weld rows' ``efc_aref`` corrected between velocity and acceleration stages.
+        the weld rows' ``efc_aref`` corrected between velocity and acceleration stages
+        (the model has no sensors), and ``fwd_position`` is the Fetch-specialised one
+        when ``config.fast_kinematics`` (see ``envs/fetch/kinematics.py``).
         """
         m = self.mx
-        if not self.config.weld_bias:
+        if not (self.config.weld_bias or self.config.fast_kinematics):
             return mjx.step(m, d)
-        d = mjx.fwd_position(m, d)
+        d = self._fwd_position(d)
         d = mjx.fwd_velocity(m, d)
-        d = self._weld_bias(d)
+        if self.config.weld_bias:
+            d = self._weld_bias(d)
         d = mjx.fwd_actuation(m, d)
         d = mjx.fwd_acceleration(m, d)
         d = mjx.solve(m, d)
@@ -290,7 +306,7 @@ class FetchEnv(GoalEnv):
     def _observation_impl(self, sim: FetchSim) -> Dict[str, jax.Array]:
         m, ids = self.mx, self.fetch.ids
         kin = sim.kin_qpos if self._stale_kin else sim.qpos
-        d = mjx.com_pos(m, mjx.kinematics(m, self._data(kin, sim.qvel)))
+        d = mjx.com_pos(m, self._kinematics(self._data(kin, sim.qvel)))
         dt = fm.CONTROL_DT
 
         def site_vel(site):
