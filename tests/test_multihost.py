@@ -17,55 +17,23 @@ writes the whole runner and metrics (``parallel.fetch``) to an ``.npz`` and its 
 from __future__ import annotations
 
 import json
-import os
-import socket
-import subprocess
 import sys
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
+from tests import multiprocess as mp
+
 PROCESSES, LOCAL_DEVICES = 2, 2
 TIMEOUT_S = 300  # all three subprocesses; about 50 s on a busy 2-core box
 
 
 # ------------------------------------------------------------------ the pytest side
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def _launch(tmp_path: Path):
-    base = {**os.environ, "JAX_PLATFORMS": "cpu", "PYTHONPATH": str(ROOT)}
-    for var in ("JAX_COORDINATOR_ADDRESS", "JAX_NUM_PROCESSES", "JAX_PROCESS_ID", "HID_JAX_DISTRIBUTED"):
-        base.pop(var, None)
     script = str(Path(__file__).resolve())
-    jobs = {"reference": ([sys.executable, script, "reference", str(tmp_path)], base)}
-    flags = (os.environ.get("XLA_FLAGS", "") + f" --xla_force_host_platform_device_count={LOCAL_DEVICES}").strip()
-    port = _free_port()
-    for i in range(PROCESSES):
-        env = {**base, "XLA_FLAGS": flags, "JAX_COORDINATOR_ADDRESS": f"127.0.0.1:{port}",
-               "JAX_NUM_PROCESSES": str(PROCESSES), "JAX_PROCESS_ID": str(i)}
-        jobs[f"worker{i}"] = ([sys.executable, script, "worker", str(tmp_path)], env)
-    procs = {name: subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=(tmp_path / f"{name}.log").open("w"),
-                                    stderr=subprocess.STDOUT) for name, (cmd, env) in jobs.items()}
-    deadline = time.monotonic() + TIMEOUT_S
-    try:  # a worker that fails leaves the other waiting in a collective: stop at the first failure
-        while any(p.poll() is None for p in procs.values()):
-            if time.monotonic() > deadline or any(p.returncode not in (None, 0) for p in procs.values()):
-                break
-            time.sleep(0.2)
-    finally:
-        for p in procs.values():
-            if p.poll() is None:
-                p.kill()
-                p.wait()
-    logs = {name: (tmp_path / f"{name}.log").read_text()[-4000:] for name in procs}
-    bad = {name: p.returncode for name, p in procs.items() if p.returncode != 0}
-    assert not bad, f"exit codes {bad} (killed: -9 = timeout or a failed peer)\n" + "\n".join(
-        f"--- {name}\n{logs[name]}" for name in bad)
+    jobs = {"reference": ([sys.executable, script, "reference", str(tmp_path)], mp.single_env()),
+            **mp.group("worker", [sys.executable, script, "worker", str(tmp_path)], PROCESSES, LOCAL_DEVICES)}
+    mp.launch(tmp_path, jobs, TIMEOUT_S)
 
 
 def test_two_processes_match_one(tmp_path):

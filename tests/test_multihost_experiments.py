@@ -13,9 +13,6 @@ Per process, as a user would launch it::
 from __future__ import annotations
 
 import json
-import os
-import socket
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -23,7 +20,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
+from tests import multiprocess as mp
+
 PROCESSES, LOCAL_DEVICES = 2, 2
 TIMEOUT_S = 240  # per phase; a phase takes about 40 s on a busy 2-core box
 # The tiny bit-flip run: 4 bits (7-step episodes), 16 envs x 5 iterations = 560 env steps per chunk.
@@ -32,55 +30,17 @@ TINY = ["--preset", "quick", "--n-bits", "4", "--eval-every", "5", "--methods", 
 CHUNK_FRAMES = 560
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _base_env() -> dict:
-    env = {**os.environ, "JAX_PLATFORMS": "cpu", "PYTHONPATH": str(ROOT)}
-    for var in ("JAX_COORDINATOR_ADDRESS", "JAX_NUM_PROCESSES", "JAX_PROCESS_ID", "HID_JAX_DISTRIBUTED"):
-        env.pop(var, None)
-    return env
-
-
 def _single(args) -> tuple:
-    return [sys.executable, "-m", "experiments.bitflip", *args], _base_env()
+    return [sys.executable, "-m", "experiments.bitflip", *args], mp.single_env()
 
 
 def _pair(name: str, args) -> dict:
-    """``{name0: (cmd, env), name1: ...}``: the two processes of one run on a fresh port."""
-    flags = (os.environ.get("XLA_FLAGS", "") + f" --xla_force_host_platform_device_count={LOCAL_DEVICES}").strip()
-    port = _free_port()
-    return {f"{name}{i}": ([sys.executable, "-m", "experiments.bitflip", *args],
-                           {**_base_env(), "XLA_FLAGS": flags, "JAX_COORDINATOR_ADDRESS": f"127.0.0.1:{port}",
-                            "JAX_NUM_PROCESSES": str(PROCESSES), "JAX_PROCESS_ID": str(i)})
-            for i in range(PROCESSES)}
+    """The two processes of one run of the bit-flip CLI."""
+    return mp.group(name, [sys.executable, "-m", "experiments.bitflip", *args], PROCESSES, LOCAL_DEVICES)
 
 
 def _launch(tmp_path: Path, jobs: dict, expect: dict) -> dict:
-    """Run ``jobs`` at once; every one must exit with its ``expect`` code (default 0). Returns the logs."""
-    procs = {name: subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=(tmp_path / f"{name}.out").open("w"),
-                                    stderr=(tmp_path / f"{name}.err").open("w"))
-             for name, (cmd, env) in jobs.items()}
-    unexpected = lambda name, p: p.returncode is not None and p.returncode != expect.get(name, 0)
-    deadline = time.monotonic() + TIMEOUT_S
-    try:  # a failed process leaves its peer waiting in a collective: stop at the first surprise
-        while any(p.poll() is None for p in procs.values()):
-            if time.monotonic() > deadline or any(unexpected(n, p) for n, p in procs.items()):
-                break
-            time.sleep(0.2)
-    finally:
-        for p in procs.values():
-            if p.poll() is None:
-                p.kill()
-                p.wait()
-    logs = {name: {s: (tmp_path / f"{name}.{s}").read_text() for s in ("out", "err")} for name in procs}
-    bad = {name: p.returncode for name, p in procs.items() if p.returncode != expect.get(name, 0)}
-    assert not bad, f"exit codes {bad} (killed: -9 = timeout or a failed peer)\n" + "\n".join(
-        f"--- {name}\n{logs[name]['out'][-3000:]}\n{logs[name]['err'][-3000:]}" for name in bad)
-    return logs
+    return mp.launch(tmp_path, jobs, TIMEOUT_S, expect)
 
 
 def _metrics(run_dir: Path) -> list:
