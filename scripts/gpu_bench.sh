@@ -86,7 +86,7 @@ JOBS
       # FETCH_OPTS: experiment options, e.g. "--num-envs 512 --steps 5120000 ...".
       opts="${FETCH_OPTS:---num-envs 256 --steps 1280000 --eval-every 10 --updates-per-iteration 200 --batch-size 4096}"
       if [ "$part" = fetch_train ]; then
-        lim 570 python3 -m experiments.fetch_push --preset paper --methods PEHID --seeds 1 $opts \
+        lim "${FETCH_LIMIT:-570}" python3 -m experiments.fetch_push --preset paper --methods PEHID --seeds 1 $opts \
           --checkpoint-every 1000 --overwrite true --out /tmp/fetch_push
         tar czf "$out/fetch_push.tgz" --exclude=checkpoints -C /tmp fetch_push
       else
