@@ -114,7 +114,7 @@ def stage_costs(task, batch, overrides, reps=20, lock=None):
         state = step(state, jnp.array([0.3, -0.2, -1.0, 0.0]))
     sim = state.sim
     d0 = env._data(sim.qpos, sim.qvel, sim.qacc_warmstart)
-    stages = [("fwd_position", lambda d: mjx.fwd_position(m, d)),
+    stages = [("fwd_position", env._fwd_position),  # the env's: Fetch-specialised with fast_kinematics
               ("fwd_velocity", lambda d: mjx.fwd_velocity(m, d)),
               ("weld_bias", env._weld_bias),
               ("fwd_actuation", lambda d: mjx.fwd_actuation(m, d)),
