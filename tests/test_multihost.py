@@ -21,6 +21,8 @@ import sys
 import time
 from pathlib import Path
 
+import pytest
+
 from tests import multiprocess as mp
 
 PROCESSES, LOCAL_DEVICES = 2, 2
@@ -29,18 +31,20 @@ TIMEOUT_S = 300  # all three subprocesses; about 50 s on a busy 2-core box
 
 # ------------------------------------------------------------------ the pytest side
 
-def _launch(tmp_path: Path):
+def _launch(tmp_path: Path, kind: str):
     script = str(Path(__file__).resolve())
-    jobs = {"reference": ([sys.executable, script, "reference", str(tmp_path)], mp.single_env()),
-            **mp.group("worker", [sys.executable, script, "worker", str(tmp_path)], PROCESSES, LOCAL_DEVICES)}
+    jobs = {"reference": ([sys.executable, script, "reference", str(tmp_path), kind], mp.single_env()),
+            **mp.group("worker", [sys.executable, script, "worker", str(tmp_path), kind], PROCESSES, LOCAL_DEVICES)}
     mp.launch(tmp_path, jobs, TIMEOUT_S)
 
 
-def test_two_processes_match_one(tmp_path):
+@pytest.mark.parametrize("kind", ["discrete", "continuous"])
+def test_two_processes_match_one(tmp_path, kind):
+    """Both trainer families; checkpoints, stops and seed checks (trainer-independent) with the discrete one."""
     import numpy as np
 
     start = time.monotonic()
-    _launch(tmp_path)
+    _launch(tmp_path, kind)
     print(f"subprocesses: {time.monotonic() - start:.1f} s")
     ref, w0, w1 = (dict(np.load(tmp_path / f"{n}.npz")) for n in ("reference", "worker0", "worker1"))
     r0, r1 = (json.loads((tmp_path / f"worker{i}.json").read_text()) for i in range(PROCESSES))
@@ -52,11 +56,13 @@ def test_two_processes_match_one(tmp_path):
         # buffer data in 4 shards over the mesh, 2 of them in this process; the rest replicated
         assert r["buffer_leaves"] and all(v == [4, False, LOCAL_DEVICES] for v in r["buffer_leaves"].values())
         assert r["replicated_leaves"] and all(v == [1, True] for v in r["replicated_leaves"].values())
+        if kind != "discrete":
+            continue
         assert r["resume_bit_identical"], r["resume_mismatch"]  # 1 chunk, save, resume to 2 == 2 chunks
         assert r["resume_restored_buffer_leaves"] == r["buffer_leaves"]
         assert r["different_seeds_error"] and "differs between processes" in r["different_seeds_error"]
         assert r["stopped"] == [1, True, 15]  # process 1's stop request stopped both after chunk 1, saved
-    assert r0["checkpoint_files"] == r1["checkpoint_files"]  # both see one shared checkpoint folder
+    assert r0.get("checkpoint_files") == r1.get("checkpoint_files")  # both see one shared checkpoint folder
 
     # every process holds the same global result
     assert w0.keys() == w1.keys() == ref.keys()
@@ -73,15 +79,27 @@ def test_two_processes_match_one(tmp_path):
     assert max(diff(k) for k in floats if k.startswith("metrics")) < 1e-5
     assert [k for k in ints if not np.array_equal(w0[k], ref[k])] == []  # buffers, actions, counters, K, keys
     assert any("hid_buffer.data" in k for k in ref) and any("replay.data" in k for k in ref)
-    assert all(np.all(ref[f"metrics['train']['{m}']"] > 0) for m in ("td_loss", "hid_loss"))  # it trained
+    trained = {"discrete": ("td_loss", "hid_loss"), "continuous": ("critic_loss", "hid_loss")}[kind]
+    assert all(np.all(ref[f"metrics['train']['{m}']"] > 0) for m in trained), sorted(ref)  # it trained
 
 
 # ------------------------------------------------------------------ the subprocess side
 
-def _setup():
+def _setup(kind: str):
     import jax
 
     import envs
+
+    if kind == "continuous":  # DDPG+HER with PEHID (Interaction TEST) on the point-reaching task
+        from hid_jax.continuous import ContinuousConfig, make_train
+
+        env = envs.make("PointReach")
+        config = ContinuousConfig(rl="ddpg", her_prob=0.8, hid="pehid", k_max=2, test="interaction",
+                                  combine="joint", hid_weight=0.1, num_envs=4, eval_every=2, num_iterations=4,
+                                  updates_per_iteration=3, eval_episodes=100, batch_size=16, hid_batch_size=16,
+                                  replay_transitions=env.spec.episode_length * 64, hid_buffer_size=256,
+                                  hidden=(16, 16))
+        return env, make_train(env, config), jax.random.split(jax.random.key(0), 2)
     from hid_jax.discrete import DiscreteConfig, make_train
 
     # The tiny discrete run of tests/test_multidevice.py: DQN+HER with PCHID (Interaction TEST),
@@ -108,20 +126,20 @@ def _flat(runner, metrics) -> dict:
     return out
 
 
-def _reference(out: Path) -> None:
+def _reference(out: Path, kind: str) -> None:
     import jax
     import numpy as np
 
     from hid_jax import training
 
     start = time.monotonic()
-    _, trainer, keys = _setup()
+    _, trainer, keys = _setup(kind)
     runner, metrics = training.run(trainer, keys, devices=jax.devices()[:1])
     np.savez(out / "reference.npz", **_flat(runner, metrics))
     print(f"reference: {time.monotonic() - start:.1f} s")
 
 
-def _worker(out: Path) -> None:
+def _worker(out: Path, kind: str) -> None:
     import dataclasses
 
     import jax
@@ -131,7 +149,7 @@ def _worker(out: Path) -> None:
 
     start = time.monotonic()
     assert parallel.initialize_distributed()  # from JAX_COORDINATOR_ADDRESS / _NUM_PROCESSES / _PROCESS_ID
-    env, trainer, keys = _setup()
+    env, trainer, keys = _setup(kind)
     me = jax.process_index()
     mesh = parallel.make_mesh()  # every device of every process
     result = {"process": [me, jax.process_count()], "devices": [jax.device_count(), jax.local_device_count()],
@@ -151,6 +169,10 @@ def _worker(out: Path) -> None:
     placed = placement(runner)
     result["buffer_leaves"] = {k: v for k, v in placed.items() if "replay.data" in k or "hid_buffer.data" in k}
     result["replicated_leaves"] = {k: v for k, v in placed.items() if k not in result["buffer_leaves"]}
+
+    if kind != "discrete":  # the rest is trainer-independent: checked once, with the discrete trainer
+        (out / f"worker{me}.json").write_text(json.dumps(result, indent=1))
+        return
 
     # checkpointing across processes: 1 chunk, save, resume to 2 == the uninterrupted run above
     spec = lambda **kw: checkpoint.Checkpointing(out / "ckpt", fingerprint={"env": checkpoint.env_fingerprint(env)},
@@ -192,6 +214,6 @@ def _worker(out: Path) -> None:
 
 
 if __name__ == "__main__":
-    mode, where = sys.argv[1], Path(sys.argv[2])
+    mode, where, kind = sys.argv[1], Path(sys.argv[2]), sys.argv[3]
     where.mkdir(parents=True, exist_ok=True)
-    {"reference": _reference, "worker": _worker}[mode](where)
+    {"reference": _reference, "worker": _worker}[mode](where, kind)
