@@ -38,6 +38,8 @@ from typing import Any, Dict, List, Mapping, Optional, Tuple
 import jax
 import numpy as np
 
+from hid_jax import parallel
+
 FINGERPRINT_FILE = "config.json"
 FORMAT = 1
 
@@ -251,10 +253,7 @@ class Manager:
                 from hid_jax.runs import write_json
 
                 write_json(self.directory / FINGERPRINT_FILE, fingerprint)
-        if jax.process_count() > 1:  # every process has checked the folder, config.json is written
-            from jax.experimental import multihost_utils
-
-            multihost_utils.sync_global_devices("hid_jax.checkpoint.Manager")
+        parallel.barrier("hid_jax.checkpoint.Manager")  # every process checked the folder; config.json written
         options = ocp.CheckpointManagerOptions(max_to_keep=spec.keep, create=True, cleanup_tmp_directories=True,
                                                enable_async_checkpointing=spec.async_save)
         self._ocp = ocp

@@ -218,6 +218,24 @@ def fetch(tree: Any) -> Any:
     return jax.tree.map(one, tree)
 
 
+def barrier(name: str) -> None:
+    """With several processes, wait until every process got here (a no-op with one)."""
+    if jax.process_count() > 1:
+        from jax.experimental import multihost_utils
+
+        multihost_utils.sync_global_devices(name)
+
+
+def process_values(value: int) -> np.ndarray:
+    """Every process's ``value`` (an int), indexed by process: a tiny all-gather, so a
+    collective with several processes; ``[value]`` with one."""
+    if jax.process_count() == 1:
+        return np.asarray([int(value)])
+    from jax.experimental import multihost_utils
+
+    return np.asarray(multihost_utils.process_allgather(np.int32(value))).reshape(-1)
+
+
 def _is_key(x) -> bool:
     return hasattr(x, "dtype") and jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key)
 

@@ -20,8 +20,8 @@ Several processes of one run (``jax.distributed``, :func:`hid_jax.parallel.initi
 every process runs the same computation and checks the run folder, but only the primary
 process (:func:`is_primary`, process 0) creates, clears and writes it -- config.json, the
 metric logs, TensorBoard, methods/, summary.json, curves.json, plots -- and shows the
-progress display (:func:`say` prints from it alone); :func:`barrier` makes the others wait
-for it.  The folder must be storage that every process sees.  With one process all of
+progress display (:func:`say` prints from it alone); :func:`hid_jax.parallel.barrier` makes the
+others wait for it.  The folder must be storage that every process sees.  With one process all of
 this is the plain single-process behaviour.
 """
 
@@ -40,6 +40,8 @@ from typing import Any, Dict, Iterable, List, Mapping, Optional, Sequence
 
 import jax
 import numpy as np
+
+from hid_jax import parallel
 
 
 class RunDirExists(SystemExit):
@@ -67,14 +69,6 @@ def is_primary() -> bool:
     return jax.process_index() == 0
 
 
-def barrier(name: str) -> None:
-    """With several processes, wait until every process got here (a no-op with one)."""
-    if jax.process_count() > 1:
-        from jax.experimental import multihost_utils
-
-        multihost_utils.sync_global_devices(name)
-
-
 def say(*args, **kwargs) -> None:
     """``print`` from the primary process only (one copy of each message for a multi-process run)."""
     if is_primary():
@@ -87,11 +81,7 @@ def _agree(problem: Optional[str], what: str) -> Optional[str]:
     With several processes this is a collective (one tiny all-gather), so no process acts on the
     folder before all of them checked it, and all exit together; with one it returns ``problem``.
     """
-    if jax.process_count() == 1:
-        return problem
-    from jax.experimental import multihost_utils
-
-    refused = np.asarray(multihost_utils.process_allgather(np.int32(problem is not None))).reshape(-1)
+    refused = parallel.process_values(problem is not None)
     if problem is None and refused.any():
         problem = f"{what}: process {', '.join(map(str, np.flatnonzero(refused)))} refused it (see its message)"
     return problem
@@ -138,7 +128,7 @@ def prepare_run_dir(out: str, overwrite: bool, resume: bool = False) -> Path:
             for name in (METRICS_JSONL, METRICS_CSV, CONFIG_FILE, "summary.json", "curves.json"):
                 (path / name).unlink(missing_ok=True)
         path.mkdir(parents=True, exist_ok=True)
-    barrier("hid_jax.runs.prepare_run_dir")  # the folder is ready before any process uses it
+    parallel.barrier("hid_jax.runs.prepare_run_dir")  # the folder is ready before any process uses it
     return path
 
 

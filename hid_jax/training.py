@@ -27,7 +27,6 @@ from typing import Any, Callable, Dict, NamedTuple, Optional, Sequence, Tuple
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from hid_jax import parallel
 
@@ -111,11 +110,7 @@ def _agreed_stop(signum: Optional[int]) -> Optional[int]:
     so all must stop after the same chunk: one tiny all-gather per chunk, and any process's
     request stops them all (a no-op with one process).
     """
-    if jax.process_count() == 1:
-        return signum
-    from jax.experimental import multihost_utils
-
-    asked = np.asarray(multihost_utils.process_allgather(np.int32(signum or 0))).reshape(-1)
+    asked = parallel.process_values(signum or 0)
     return int(asked[asked > 0][0]) if (asked > 0).any() else None
 
 
