@@ -9,6 +9,7 @@ servos, stale kinematics, finger-table and object-table contacts (from step 3) i
 
 import jax
 import jax.numpy as jnp
+import mujoco
 import numpy as np
 import pytest
 from mujoco import mjx
@@ -111,3 +112,13 @@ def test_env_fast_kinematics_same_trajectory():
 def test_fast_kinematics_config_is_validated():
     with pytest.raises(ValueError, match="fast_kinematics"):
         envs.make("FetchReach", fast_kinematics=1)
+
+
+@pytest.mark.parametrize("xml, word", [
+    ('<mujoco><worldbody><body><joint type="ball"/><geom size=".1"/></body></worldbody></mujoco>', "ball joint"),
+    ('<mujoco><worldbody><body mocap="true"><body><joint type="hinge"/><geom size=".1"/></body></body>'
+     '</worldbody></mujoco>', "attached to a mocap body"),
+])
+def test_unsupported_model_structure_is_a_clear_error(xml, word):
+    with pytest.raises(ValueError, match=word):
+        make_kinematics(mujoco.MjModel.from_xml_string(xml))

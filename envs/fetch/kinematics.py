@@ -29,7 +29,8 @@ in MJX.  Results equal MJX's to float32 rounding (~1e-7; constants are folded in
 float64, and rotations of offsets use matrices rather than quaternions).
 :func:`make_fwd_position` is ``mjx.fwd_position`` with this kinematics in place of
 ``smooth.kinematics``.
-Ball joints and bodies attached to a mocap body are not supported (Fetch has neither).
+Models with ball joints or bodies attached to a mocap body raise ValueError (Fetch has neither;
+``FetchConfig(fast_kinematics=False)`` runs MJX's generic path).
 """
 
 from __future__ import annotations
@@ -101,7 +102,11 @@ class _Moving:
 
 
 def make_kinematics(m: mujoco.MjModel) -> Callable[[mjx.Data], mjx.Data]:
-    """``kinematics(d) -> d`` equal to ``mjx.kinematics(mjx.put_model(m), d)`` (see module doc)."""
+    """``kinematics(d) -> d`` equal to ``mjx.kinematics(mjx.put_model(m), d)`` (see module doc).
+
+    Raises ValueError for a model structure it does not handle (ball joints, bodies below a
+    mocap body), at build time, never a silent wrong result.
+    """
     nbody = m.nbody
     # each body: ("const", pos, quat) in the world, or ("rel", moving body id, pos, quat)
     # relative to its nearest moving ancestor-or-self (a moving body: itself, identity)
@@ -123,16 +128,18 @@ def make_kinematics(m: mujoco.MjModel) -> Callable[[mjx.Data], mjx.Data]:
         for j in jnt:
             t = int(m.jnt_type[j])
             if t == mujoco.mjtJoint.mjJNT_BALL:
-                raise NotImplementedError("ball joints are not supported")
+                raise ValueError(f"make_kinematics: joint {j} is a ball joint; this kinematics handles hinge, "
+                                 "slide and free joints only (use mjx.kinematics)")
             adr = int(m.jnt_qposadr[j])
             joints.append((j, t, adr, m.jnt_pos[j].astype(float), m.jnt_axis[j].astype(float),
                            float(m.qpos0[adr])))
         if mocap >= 0 and p != 0:
-            raise NotImplementedError("mocap bodies must be children of the world")
+            raise ValueError(f"make_kinematics: mocap body {b} is not a child of the world (MuJoCo requires it)")
         moving.append(_Moving(b, base, pos, quat, joints, mocap))
         frames.append(("rel", b, np.zeros(3), _IDENTITY_QUAT.copy()))
     if np.any(m.body_mocapid[m.body_parentid[1:]] >= 0):
-        raise NotImplementedError("bodies attached to a mocap body are not supported")
+        raise ValueError("make_kinematics: a body is attached to a mocap body; this kinematics needs mocap "
+                         "bodies to be leaves (use mjx.kinematics)")
 
     const_xpos = [f[1] if f[0] == "const" else None for f in frames]
     const_xquat = [f[2] if f[0] == "const" else None for f in frames]
