@@ -243,12 +243,7 @@ def make_train(env: GoalEnv, config: ContinuousConfig, eval_key: Optional[jax.Ar
     ``trainer.policy(runner, obs)`` is the deterministic policy that evaluation uses
     (one seed's runner, a batch of observations).
     """
-    config.validate()
-    space = env.spec.action_space
-    if not isinstance(space, Box):
-        raise ValueError(f"make_train (continuous) needs a Box action space, {env.name} has {space}")
-    if config.test == "ground_truth" and config.uses_hid and not hasattr(env, "steps_to"):
-        raise ValueError(f"test='ground_truth' needs env.steps_to, which {env.name} lacks")
+    space = config.checked_action_space(env, Box, "continuous")
     c = config
     t_len = env.spec.episode_length
     action_dim = int(jnp.prod(jnp.asarray(space.shape)))
@@ -420,10 +415,8 @@ def make_train(env: GoalEnv, config: ContinuousConfig, eval_key: Optional[jax.Ar
         if c.uses_hid:
             metrics["hid_loss"] = hid_loss
             if pchid:
-                # Only losses from real (non-empty-buffer) batches count towards convergence.
-                sched = hidlib.k_schedule_update(runner.schedule, hid_loss, c.k_max, c.k_growth_threshold)
-                sched = jax.tree.map(lambda new, old: jnp.where(valid[0], new, old), sched, runner.schedule)
-                runner = runner.replace(schedule=sched)
+                runner = runner.replace(schedule=hidlib.k_schedule_update(
+                    runner.schedule, hid_loss, c.k_max, c.k_growth_threshold, valid=valid[0]))
         return runner.replace(gradient_steps=runner.gradient_steps + 1), metrics
 
     def polyak_update(target, online):

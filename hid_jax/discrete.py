@@ -144,12 +144,7 @@ def make_train(env: GoalEnv, config: DiscreteConfig, eval_states: Optional[State
     succeeds if greedy acting reaches the goal within ``eval_budget`` steps (per
     state; default the episode length).  Default: 256 fresh starts from a fixed key.
     """
-    config.validate()
-    space = env.spec.action_space
-    if not isinstance(space, Discrete):
-        raise ValueError(f"make_train (discrete) needs a Discrete action space, {env.name} has {space}")
-    if config.test == "ground_truth" and config.uses_hid and not hasattr(env, "steps_to"):
-        raise ValueError(f"test='ground_truth' needs env.steps_to, which {env.name} lacks")
+    space = config.checked_action_space(env, Discrete, "discrete")
     n_act = space.n
     c = config
     t_len = env.spec.episode_length
@@ -299,10 +294,8 @@ def make_train(env: GoalEnv, config: DiscreteConfig, eval_states: Optional[State
         if c.uses_hid:
             metrics["hid_loss"] = hid_loss
             if pchid:
-                # Only losses from real (non-empty-buffer) batches count towards convergence.
-                sched = hidlib.k_schedule_update(runner.schedule, hid_loss, c.k_max, c.k_growth_threshold)
-                sched = jax.tree.map(lambda new, old: jnp.where(valid[0], new, old), sched, runner.schedule)
-                runner = runner.replace(schedule=sched)
+                runner = runner.replace(schedule=hidlib.k_schedule_update(
+                    runner.schedule, hid_loss, c.k_max, c.k_growth_threshold, valid=valid[0]))
         return runner.replace(gradient_steps=runner.gradient_steps + 1), metrics
 
     # ---------------------------------------------------------------- one iteration

@@ -20,7 +20,7 @@ Every TEST also rejects a pair whose goal s_t already achieves (0 steps).
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Callable, Dict, Optional, Tuple
+from typing import Any, Callable, Dict, Optional, Tuple, Union
 
 import jax
 import jax.numpy as jnp
@@ -64,6 +64,21 @@ class MethodFlags:
             bad("her_prob", "must be in [0, 1]")
         if self.rl == "none" and self.her_prob > 0:
             bad("her_prob", f"needs {her_needs}")
+
+    def checked_action_space(self, env: GoalEnv, space_type: type, trainer: str):
+        """Validate the config against ``env`` for ``make_train`` of ``trainer``; the action space.
+
+        Raises ValueError for an action space that is not a ``space_type`` or a ground-truth
+        TEST on an env without ``steps_to`` (the true distances it needs).
+        """
+        self.validate()
+        space = env.spec.action_space
+        if not isinstance(space, space_type):
+            raise ValueError(f"make_train ({trainer}) needs a {space_type.__name__} action space, "
+                             f"{env.name} has {space}")
+        if self.test == "ground_truth" and self.uses_hid and not hasattr(env, "steps_to"):
+            raise ValueError(f"test='ground_truth' needs env.steps_to, which {env.name} lacks")
+        return space
 
 
 @struct.dataclass
@@ -194,8 +209,16 @@ def k_schedule_init(k_start: int, window: int) -> KSchedule:
     return KSchedule(k=jnp.asarray(k_start, jnp.int32), losses=jnp.zeros((2 * window,)), count=jnp.zeros((), jnp.int32))
 
 
-def k_schedule_update(sched: KSchedule, loss: jax.Array, k_max: int, threshold: float) -> KSchedule:
-    """Record one HID loss and grow K (up to ``k_max``) if the loss has flattened."""
+def k_schedule_update(sched: KSchedule, loss: jax.Array, k_max: int, threshold: float,
+                      valid: Union[jax.Array, bool] = True) -> KSchedule:
+    """Record one HID loss and grow K (up to ``k_max``) if the loss has flattened.
+
+    Where ``valid`` is false (the loss came from an empty buffer's padding, not real
+    pairs) the schedule is returned unchanged: only real losses count towards convergence.
+    """
+    if valid is not True:
+        new = k_schedule_update(sched, loss, k_max, threshold)
+        return jax.tree.map(lambda n, o: jnp.where(valid, n, o), new, sched)
     n = sched.losses.shape[0]
     window = n // 2
     pos = sched.count % n

@@ -237,12 +237,7 @@ def make_train(env: GoalEnv, config: PPOConfig, eval_key: Optional[jax.Array] = 
     The evaluation episodes start from ``config.eval_episodes`` resets drawn once from
     ``eval_key`` (default a fixed key), the same set at every evaluation.
     """
-    config.validate()
-    space = env.spec.action_space
-    if not isinstance(space, Box):
-        raise ValueError(f"make_train (ppo) needs a Box action space, {env.name} has {space}")
-    if config.test == "ground_truth" and config.uses_hid and not hasattr(env, "steps_to"):
-        raise ValueError(f"test='ground_truth' needs env.steps_to, which {env.name} lacks")
+    space = config.checked_action_space(env, Box, "ppo")
     c = config
     t_len = env.spec.episode_length
     num_mb, mb_size = c.minibatches(t_len)
@@ -439,10 +434,9 @@ def make_train(env: GoalEnv, config: PPOConfig, eval_key: Optional[jax.Array] = 
             runner = runner.replace(policy={**runner.policy, "actor": params}, hid_opt=hid_opt)
         else:
             runner = runner.replace(hid_params=params, hid_opt=hid_opt)
-        if pchid:  # only losses of real (non-empty-buffer) batches count towards convergence
-            sched = hidlib.k_schedule_update(runner.schedule, loss, c.k_max, c.k_growth_threshold)
-            runner = runner.replace(schedule=jax.tree.map(lambda new, old: jnp.where(valid[0], new, old),
-                                                          sched, runner.schedule))
+        if pchid:
+            runner = runner.replace(schedule=hidlib.k_schedule_update(
+                runner.schedule, loss, c.k_max, c.k_growth_threshold, valid=valid[0]))
         return runner, loss
 
     def minibatch_step(runner: Runner, inp, batch, clip):

@@ -75,10 +75,14 @@ JOBS
       python3 -m benchmarks.merge_results "$out/profile.json" /tmp/par/*.json
       tar czf "$out/profile_logs.tgz" -C /tmp/par . ;;
     gridworld_sweep)
-      # The 16x16 paper sweep: 14 methods x 10 seeds x 500 episodes, all methods at once
-      # (GRIDWORLD_METHODS / GRIDWORLD_LIMIT narrow it to fit a call).
+      # The 16x16 paper sweep: 14 methods x 10 seeds x 500 episodes. GRIDWORLD_PARALLEL methods
+      # train at once (default all 14); with fewer, the rest start as threads free up, in
+      # --methods order ("all" = METHODS order: Fig. 3a, then the TESTs, then Fig. 5a), so a call
+      # cut short by GRIDWORLD_LIMIT still returns the first methods whole. The log is in the tarball.
       lim "${GRIDWORLD_LIMIT:-540}" python3 -m experiments.gridworld --preset paper --methods "${GRIDWORLD_METHODS:-all}" \
-        --parallel-methods 14 --checkpoint-every 1000 --overwrite true --out /tmp/gridworld
+        --parallel-methods "${GRIDWORLD_PARALLEL:-14}" --checkpoint-every 1000 --overwrite true --out /tmp/gridworld \
+        | tee /tmp/gridworld_sweep.log
+      cp /tmp/gridworld_sweep.log /tmp/gridworld/ 2>/dev/null
       tar czf "$out/gridworld_sweep.tgz" --exclude=checkpoints -C /tmp gridworld ;;
     fetch_train|fetch_parts)
       # FetchPush PEHID (+DDPG+HER, joint): fetch_train runs it to the end (time to 0.9 in its

@@ -1,5 +1,6 @@
 """HID core: k-step relabelling, the TESTs, buffers, PCHID's K, on hand-built cases with known answers."""
 
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -222,6 +223,23 @@ def test_k_schedule_grows_only_when_flat():
     assert int(sched.k) == 5  # capped at k_max
 
 
+def test_k_schedule_ignores_losses_of_empty_batches():
+    """``valid=False`` (a padded batch from an empty buffer) leaves the schedule as it was,
+    also under jit with a traced flag; ``valid=True`` equals the default."""
+    update = jax.jit(lambda s, loss, v: hidlib.k_schedule_update(s, loss, 5, 0.03, valid=v))
+    sched = hidlib.k_schedule_init(1, window=10)
+    for _ in range(19):
+        sched = update(sched, jnp.asarray(0.5), jnp.asarray(True))
+    frozen = sched
+    for _ in range(50):  # would grow K on the 20th flat loss if counted
+        sched = update(sched, jnp.asarray(0.5), jnp.asarray(False))
+    chex.assert_trees_all_equal(sched, frozen)
+    sched = update(sched, jnp.asarray(0.5), jnp.asarray(True))
+    plain = hidlib.k_schedule_update(frozen, jnp.asarray(0.5), k_max=5, threshold=0.03)
+    chex.assert_trees_all_equal(sched, plain)
+    assert int(sched.k) == 2
+
+
 def test_rnd_novelty_falls_on_seen_inputs():
     import optax
     from hid_jax.networks import Embedding
@@ -249,3 +267,26 @@ def test_rnd_novelty_falls_on_seen_inputs():
     assert float(n_seen) < 0.05 * float(n_unseen)
     cands = hidlib.Candidates(sim=None, goal=None, action=None, k=jnp.array([1, 2, 2]), valid=None, trivial=None)
     np.testing.assert_array_equal(hidlib.rnd_test(jnp.array([0.0, 0.1, 0.5]), cands, 0.3), [True, False, True])
+
+
+def test_trainers_check_the_action_space_and_ground_truth_distances():
+    """Every trainer's make_train starts with ``checked_action_space``: the wrong space type,
+    or a ground-truth TEST on an env without ``steps_to``, is a ValueError naming both."""
+    from envs.core import Box, Discrete
+    from hid_jax.discrete import DiscreteConfig
+
+    bitflip, point = envs.make("BitFlip", n_bits=3), envs.make("PointReach")
+    assert DiscreteConfig().checked_action_space(bitflip, Discrete, "discrete") is bitflip.spec.action_space
+    with pytest.raises(ValueError, match=r"make_train \(discrete\) needs a Discrete action space, PointReach has"):
+        DiscreteConfig().checked_action_space(point, Discrete, "discrete")
+
+    class NoDistances:  # an env that cannot say true distances (like Fetch)
+        spec, name = bitflip.spec, "NoDistances"
+
+    gt = DiscreteConfig(hid="pchid", test="ground_truth")
+    with pytest.raises(ValueError, match="test='ground_truth' needs env.steps_to, which NoDistances lacks"):
+        gt.checked_action_space(NoDistances(), Discrete, "discrete")
+    assert gt.checked_action_space(bitflip, Discrete, "discrete") is bitflip.spec.action_space
+    DiscreteConfig(hid="pchid", test="interaction").checked_action_space(NoDistances(), Discrete, "discrete")
+    with pytest.raises(ValueError, match="k_max"):  # the config's own checks run first
+        DiscreteConfig(k_max=0).checked_action_space(bitflip, Box, "discrete")
