@@ -78,7 +78,7 @@ JOBS
       # The 16x16 paper sweep: 14 methods x 10 seeds x 500 episodes. GRIDWORLD_PARALLEL methods
       # train at once (default all 14); with fewer, the rest start as threads free up, in
       # --methods order ("all" = METHODS order: Fig. 3a, then the TESTs, then Fig. 5a), so a call
-      # cut short by GRIDWORLD_LIMIT still returns the first methods whole. The log is in the tarball.
+      # cut short by GRIDWORLD_LIMIT still returns the first methods whole. The log's last 60 lines go in the tarball.
       lim "${GRIDWORLD_LIMIT:-540}" python3 -m experiments.gridworld --preset paper --methods "${GRIDWORLD_METHODS:-all}" \
         --parallel-methods "${GRIDWORLD_PARALLEL:-14}" --checkpoint-every 1000 --overwrite true --out /tmp/gridworld \
         | tee /tmp/gridworld_sweep.log

@@ -117,7 +117,7 @@ class FetchEnv(GoalEnv):
         assert m.nsensor == 0  # physics_step skips mjx.forward's (empty) sensor stages
         if config.fast_kinematics:
             self._kinematics = fk.make_kinematics(m)
-            self._fwd_position = fk.make_fwd_position(m, self.mx)
+            self._fwd_position = fk.make_fwd_position(self.mx, self._kinematics)
         else:
             self._kinematics = lambda d: mjx.kinematics(self.mx, d)
             self._fwd_position = lambda d: mjx.fwd_position(self.mx, d)

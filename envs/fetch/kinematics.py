@@ -133,8 +133,6 @@ def make_kinematics(m: mujoco.MjModel) -> Callable[[mjx.Data], mjx.Data]:
             adr = int(m.jnt_qposadr[j])
             joints.append((j, t, adr, m.jnt_pos[j].astype(float), m.jnt_axis[j].astype(float),
                            float(m.qpos0[adr])))
-        if mocap >= 0 and p != 0:
-            raise ValueError(f"make_kinematics: mocap body {b} is not a child of the world (MuJoCo requires it)")
         moving.append(_Moving(b, base, pos, quat, joints, mocap))
         frames.append(("rel", b, np.zeros(3), _IDENTITY_QUAT.copy()))
     if np.any(m.body_mocapid[m.body_parentid[1:]] >= 0):
@@ -226,12 +224,12 @@ def make_kinematics(m: mujoco.MjModel) -> Callable[[mjx.Data], mjx.Data]:
     return kinematics
 
 
-def make_fwd_position(m: mujoco.MjModel, mx: mjx.Model) -> Callable[[mjx.Data], mjx.Data]:
-    """``mjx.fwd_position(mx, d)`` with :func:`make_kinematics` in place of ``smooth.kinematics``.
+def make_fwd_position(mx: mjx.Model, kinematics: Callable[[mjx.Data], mjx.Data]) -> Callable[[mjx.Data], mjx.Data]:
+    """``mjx.fwd_position(mx, d)`` with ``kinematics`` (from :func:`make_kinematics`) in place of
+    ``smooth.kinematics``.
 
     Same stages, same order as ``mujoco.mjx._src.forward.fwd_position`` (MJX 3.17).
     """
-    kinematics = make_kinematics(m)
 
     def fwd_position(d: mjx.Data) -> mjx.Data:
         with jax.named_scope("fwd_position"):
