@@ -125,10 +125,25 @@ def candidate_obs(env: GoalEnv, cands: Candidates) -> Dict[str, jax.Array]:
 
 # --------------------------------------------------------------------------- TESTs
 def interaction_test(env: GoalEnv, greedy: Policy, params: Any, key: jax.Array, cands: Candidates, k_max: int) -> jax.Array:
-    """Keep (s_t, g') as k-step if the greedy policy from s_t does not reach g' in < k steps."""
-    states = jax.vmap(env.restore)(cands.sim, cands.goal)
-    first = first_success_step(env, greedy, params, key, states, k_max - 1)
-    return first >= cands.k
+    """Keep (s_t, g') as k-step if the greedy policy from s_t does not reach g' in < k steps.
+
+    ``cands`` in :func:`make_candidates`' layout (k varies fastest).  Each horizon k is rolled
+    only its own k - 1 steps, one batch per k: K(K-1)/2 policy and env steps per (episode, t)
+    instead of K(K-1) when every candidate rolls K - 1, half the cost, since on Fetch the TEST
+    is most of an iteration.  The price is K - 1 traced rollouts instead of one (compile time).
+    """
+    n = cands.k.shape[0]
+    if n % k_max:
+        raise ValueError(f"interaction_test: {n} candidates do not split into rows of k_max={k_max} "
+                         "(pass make_candidates' output)")
+    by_k = lambda x: x.reshape((n // k_max, k_max) + x.shape[1:])
+    sim, goal = jax.tree.map(by_k, cands.sim), by_k(cands.goal)
+    passed = []
+    for j, key_j in enumerate(jax.random.split(key, k_max)):  # column j holds k = j + 1
+        states = jax.vmap(env.restore)(jax.tree.map(lambda x: x[:, j], sim), goal[:, j])
+        first = first_success_step(env, greedy, params, key_j, states, j)  # j + 1 when never reached
+        passed.append(first > j)
+    return jnp.stack(passed, axis=1).reshape(n)
 
 
 def ground_truth_test(env: GoalEnv, cands: Candidates) -> jax.Array:

@@ -13,7 +13,7 @@ from hid_jax import losses
 from hid_jax.continuous import (ContinuousConfig, make_train, normalize, normalizer_init, normalizer_std,
                                 normalizer_update, run)
 from hid_jax.losses import actor_loss, critic_loss, critic_targets
-from hid_jax.rollout import collect_episodes
+from hid_jax.rollout import collect_episodes, first_success_step
 
 BASE = dict(num_envs=16, num_iterations=200, eval_every=50, updates_per_iteration=40, batch_size=128,
             hid_batch_size=128, hidden=(64, 64), replay_transitions=20_000, hid_buffer_size=20_000)
@@ -84,6 +84,26 @@ def test_candidates_carry_continuous_actions(point):
     cands = hidlib.make_candidates(point, eps, 4, jnp.asarray(4))
     assert cands.action.shape == (3 * 20 * 4, 2)
     np.testing.assert_array_equal(cands.action.reshape(3, 20, 4, 2)[:, :, 2], eps.action)
+
+
+def test_interaction_per_k_rollouts_equal_the_plain_test_continuous(point):
+    """On continuous actions too: each k rolled k - 1 steps == every candidate rolled k_max - 1."""
+    k_max = 4
+    eps = collect_episodes(point, lambda p, obs, k: jax.random.uniform(k, (obs["observation"].shape[0], 2),
+                                                                       minval=-1, maxval=1),
+                           None, jax.random.key(1), 6)
+    cands = hidlib.make_candidates(point, eps, k_max, jnp.asarray(k_max))
+
+    def toward_goal(params, obs, key):  # a deterministic controller: full speed toward the goal
+        d = obs["desired_goal"] - obs["achieved_goal"]
+        return d / jnp.maximum(jnp.linalg.norm(d, axis=-1, keepdims=True), 1e-6)
+
+    fast = np.asarray(hidlib.interaction_test(point, toward_goal, None, jax.random.key(2), cands, k_max))
+    states = jax.vmap(point.restore)(cands.sim, cands.goal)
+    plain = np.asarray(first_success_step(point, toward_goal, None, jax.random.key(0), states, k_max - 1) >= cands.k)
+    np.testing.assert_array_equal(fast, plain)
+    usable = np.asarray(cands.valid & ~cands.trivial)
+    assert 0 < plain[usable].sum() < usable.sum()  # some pairs kept, some solved sooner
 
 
 # --------------------------------------------------------------------------- losses and normaliser

@@ -129,6 +129,46 @@ def test_interaction_with_optimal_policy_equals_ground_truth(grid):
     assert float(q["test_accuracy"]) == 1.0 and float(q["test_recall"]) == 1.0
 
 
+def interaction_reference(env, policy, cands, k_max):
+    """The TEST as the paper states it, written plainly: every candidate rolls k_max - 1 steps,
+    kept when its goal is first reached at step >= k (or never)."""
+    states = jax.vmap(env.restore)(cands.sim, cands.goal)
+    return first_success_step(env, policy, None, jax.random.key(0), states, k_max - 1) >= cands.k
+
+
+def hashed_policy(params, obs, key):
+    """Deterministic but far from optimal: reaches some goals early, others late or never."""
+    p, g = obs["position"], obs["desired_goal"]
+    return ((3 * p[:, 0] + 5 * p[:, 1] + g[:, 0] + 2 * g[:, 1]) % 8).astype(jnp.int32)
+
+
+@pytest.mark.parametrize("policy_name", ["oracle", "hashed"])
+def test_interaction_per_k_rollouts_equal_the_plain_test(grid, policy_name):
+    """Rolling each k only k - 1 steps gives the plain TEST's answer on every row, valid or not."""
+    k_max = 5
+    policy = oracle_policy(grid) if policy_name == "oracle" else hashed_policy
+    starts = jax.vmap(grid.reset)(jax.random.split(jax.random.key(4), 48))
+    random_policy = lambda params, obs, k: jax.random.randint(k, obs["position"].shape[:1], 0, 8)
+    eps = rollout_from(grid, random_policy, None, jax.random.key(5), starts, 12)
+    cands = hidlib.make_candidates(grid, eps, k_max, jnp.int32(k_max))
+    fast = np.asarray(hidlib.interaction_test(grid, policy, None, jax.random.key(6), cands, k_max))
+    plain = np.asarray(interaction_reference(grid, policy, cands, k_max))
+    np.testing.assert_array_equal(fast, plain)
+    usable = np.asarray(cands.valid & ~cands.trivial).reshape(-1, k_max)
+    by_k = plain.reshape(-1, k_max)
+    assert usable.sum() > 100
+    if policy_name == "hashed":  # the oracle shortcuts random walks; this one keeps and rejects k >= 2 pairs
+        assert by_k[:, 1:][usable[:, 1:]].sum() > 20 and (~by_k[:, 1:][usable[:, 1:]]).sum() > 20
+
+
+def test_interaction_rejects_candidates_not_in_rows_of_k_max(grid):
+    cands = hidlib.make_candidates(grid, _roll_actions(grid, jax.tree.map(lambda x: x[None], open_room(grid, (1, 1), (6, 6))),
+                                                       [E, E, E]), k_max=3, k_active=jnp.int32(3))
+    odd = jax.tree.map(lambda x: x[:-1], cands)
+    with pytest.raises(ValueError, match="rows of k_max=3"):
+        hidlib.interaction_test(grid, stay_policy, None, jax.random.key(0), odd, 3)
+
+
 def test_test_quality_counts():
     accepted = jnp.array([True, True, False, False, True])
     truth = jnp.array([True, False, True, False, True])
