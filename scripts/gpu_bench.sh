@@ -104,6 +104,19 @@ no_relabel||$sp --no-base --variants updates_per_iteration=1;k_max=1;her_prob=0.
 JOBS
         python3 -m benchmarks.merge_results "$out/fetch_train_parts.json" /tmp/par/*.json
       fi ;;
+    fetch_check)
+      # Issue-4 checks that fit a short call (~5 min on one H100, FETCH_CHECK_LIMIT): the GPU gain
+      # of the Fetch-specialised kinematics (on/off at 16k envs), Push and PickAndPlace parity
+      # beside the C engine, the offscreen render.
+      par "${FETCH_CHECK_LIMIT:-280}" <<'JOBS'
+push16k||benchmarks.fetch_throughput --T 10 --runs FetchPush:16384
+push16k_mjx_kinematics||benchmarks.fetch_throughput --T 10 --runs FetchPush:16384:fast_kinematics=False
+parity_push||benchmarks.fetch_parity --host --tasks FetchPush
+parity_pnp||benchmarks.fetch_parity --host --tasks FetchPickAndPlace
+JOBS
+      MUJOCO_GL=egl lim 40 python3 -m benchmarks.fetch_render_check --out "$out/fetch_frames.png"
+      python3 -m benchmarks.merge_results "$out/fetch_check.json" /tmp/par/*.json
+      tar czf "$out/fetch_check_logs.tgz" -C /tmp/par . ;;
     setup) ;;  # the preamble alone: install the wheels and loaders before parts start side by side
     render_check)
       MUJOCO_GL=egl lim 240 python3 -m benchmarks.fetch_render_check --out "$out/fetch_frames.png" ;;
