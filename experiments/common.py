@@ -27,7 +27,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from hid_jax import checkpoint, cli, runs
+from hid_jax import checkpoint, cli, runs, sweep
 from hid_jax import parallel as parallelism  # run_methods has an argument named parallel
 from hid_jax.cli import field
 from hid_jax.discrete import DiscreteConfig, make_train, run
@@ -47,6 +47,7 @@ class ExperimentConfig:
     seed: int = field(0, "base PRNG seed")
     methods: str = field("all", "comma-separated method names or figure keys")
     parallel_methods: int = field(1, "methods trained at once (host threads); >1 helps on a GPU")
+    vmap_methods: bool = field(True, "train methods that differ only in numeric hyperparameters as one vmapped program")
     preset: str = field("paper", "set by --preset")
 
     def validate(self) -> None:
@@ -106,14 +107,15 @@ def run_methods(env, method_configs: Mapping[str, Any], seeds: int, seed: int,
                 status: Callable[[str, Any, int, Dict[str, Any]], str] = discrete_status,
                 env_steps_per_iteration: Optional[Callable[[Any], int]] = None,
                 resume: bool = False, checkpoint_every: int = 10, keep_checkpoints: int = 3,
-                tensorboard: bool = False, eval_fingerprint: Any = None) -> Dict[str, Dict[str, Any]]:
+                tensorboard: bool = False, eval_fingerprint: Any = None,
+                vmap_methods: bool = False) -> Dict[str, Dict[str, Any]]:
     """Train every method (all seeds in parallel under ``vmap``) with a live progress display.
 
     ``make_trainer(name, config)`` builds a method's trainer (default: the discrete
     trainer with ``eval_states`` / ``eval_budget`` / ``eval_steps``); ``status(name,
     config, chunk_index, metrics)`` is its progress line after each chunk;
     ``env_steps_per_iteration(config)`` goes to :func:`summarise`.
-    ``parallel > 1`` trains that many methods at once from host threads: one small
+    ``parallel > 1`` trains that many methods (groups) at once from host threads: one small
     method leaves a GPU mostly idle between kernel launches, and JAX releases the
     GIL while compiling and running, so several methods share the device well.
     Results do not depend on it.  Returns, per method, summary statistics plus raw
@@ -131,6 +133,12 @@ def run_methods(env, method_configs: Mapping[str, Any], seeds: int, seed: int,
     over one mesh of all their devices; methods then train one after another whatever
     ``parallel`` says (each process must issue the same collectives in the same order), and
     only the primary process writes ``run_dir`` and shows progress.
+
+    ``vmap_methods`` trains methods whose configs differ only in numeric hyperparameters
+    (:func:`vmap_groups`) as one program, stacked under ``vmap`` (:mod:`hid_jax.sweep`): the same
+    numbers as one by one, for about the cost of one on a GPU that small methods leave idle.
+    Such a group checkpoints as one (``checkpoints/A + B``); each method's result names its
+    group in ``trained_with`` and carries the group's wall-clock.
     """
     from concurrent.futures import ThreadPoolExecutor
 
@@ -143,58 +151,84 @@ def run_methods(env, method_configs: Mapping[str, Any], seeds: int, seed: int,
         make_trainer = lambda name, config: make_train(env, config, eval_states, eval_budget, eval_steps)
     total_chunks = sum(c.num_iterations // c.eval_every for c in method_configs.values())
     keys = jax.random.split(jax.random.key(seed), seeds)
+    groups = vmap_groups(method_configs) if vmap_methods else [[item] for item in method_configs.items()]
     with runs.Progress(total_chunks, "starting") as progress:
 
-        def train_one(item):
-            name, config = item
-            trainer = make_trainer(name, config)
+        def train_group(group):
+            """One program for the group's methods (``sweep.vmap_configs`` when more than one)."""
+            names, configs = [n for n, _ in group], [c for _, c in group]
+            if len(group) == 1:
+                trainer = make_trainer(names[0], configs[0])
+            else:
+                trainer = sweep.vmap_configs(lambda config: make_trainer(names[0], config), configs)
+            members = lambda tree, axis: [tree] if len(group) == 1 else sweep.split(tree, len(group), axis)
+            config = configs[0]  # the group's sizes are shared
             per_iteration = (config.num_envs * env.spec.episode_length if env_steps_per_iteration is None
                              else env_steps_per_iteration(config))
-            spec, log, start_chunk = None, None, 0
+            spec, logs, start_chunk = None, [None] * len(group), 0
             if run_dir is not None:
-                ckpt_dir = runs.checkpoint_dir(run_dir, name)
+                ckpt_dir = runs.checkpoint_dir(run_dir, " + ".join(names))
                 latest = checkpoint.latest_step(ckpt_dir) if resume else None  # None: never checkpointed
                 start_chunk = latest or 0
                 fingerprint = (eval_states, eval_budget, eval_steps) if eval_fingerprint is None else eval_fingerprint
                 spec = checkpoint.Checkpointing(
                     ckpt_dir, every=checkpoint_every, keep=keep_checkpoints, resume=latest is not None,
-                    fingerprint={"method": name, "env": checkpoint.env_fingerprint(env),
+                    fingerprint={"method": names[0] if len(names) == 1 else names, "env": checkpoint.env_fingerprint(env),
                                  "eval": checkpoint.tree_digest(fingerprint)})
-                log = runs.MetricsLog(run_dir, name, config.eval_every * config.num_envs,
-                                      config.eval_every * per_iteration, tensorboard)
+                logs = [runs.MetricsLog(run_dir, name, config.eval_every * config.num_envs,
+                                        config.eval_every * per_iteration, tensorboard) for name in names]
                 if resume:
-                    log.truncate(start_chunk)  # drop lines logged after the last checkpoint
-                    progress.skip(start_chunk, description=name)
+                    for name, log in zip(names, logs):
+                        log.truncate(start_chunk)  # drop lines logged after the last checkpoint
+                        progress.skip(start_chunk, description=name)
             start = time.time()
             chunk_times: list = []
+            wall_s = lambda: logs[0].wall_s if logs[0] is not None else time.time() - start
 
             def on_chunk(i, metrics):
                 metrics = parallelism.fetch(metrics)  # replicated: host numpy in every process
-                if log is not None:
-                    log.append(i, metrics)
+                for name, c, log, m in zip(names, configs, logs, members(metrics, 1)):
+                    if log is not None:
+                        log.append(i, m)
+                    progress.advance(status(name, c, i, m), description=name)
                 # After the chunk's metrics reached the host; a resumed run counts from its own start.
-                chunk_times.append(log.wall_s if log is not None else time.time() - start)
-                progress.advance(status(name, config, i, metrics), description=name)
+                chunk_times.append(wall_s())
 
             _, metrics = run(trainer, keys, on_chunk, checkpoint=spec)
             metrics = parallelism.fetch(jax.block_until_ready(metrics))
-            wall = log.wall_s if log is not None else time.time() - start
-            result = summarise(env, config, metrics, wall, seeds, per_iteration)
-            # Wall-clock at each evaluation run in this process (the first includes compiling):
-            # time-to-success curves; chunks restored from a checkpoint have no entry here.
-            result["curves"]["wall_clock_s"] = [float("nan")] * start_chunk + chunk_times
-            if run_dir is not None and runs.is_primary():
-                (run_dir / "methods").mkdir(exist_ok=True)
-                runs.write_json(run_dir / "methods" / (name.replace(" ", "_").replace("/", "_") + ".json"), result)
-            return name, result
+            wall, done = wall_s(), []
+            for name, c, m in zip(names, configs, members(metrics, 2)):
+                result = summarise(env, c, m, wall, seeds, per_iteration)
+                # Wall-clock at each evaluation run in this process (the first includes compiling):
+                # time-to-success curves; chunks restored from a checkpoint have no entry here.
+                result["curves"]["wall_clock_s"] = [float("nan")] * start_chunk + chunk_times
+                if len(group) > 1:
+                    result["trained_with"] = names  # one program: the wall-clock is the group's
+                if run_dir is not None and runs.is_primary():
+                    (run_dir / "methods").mkdir(exist_ok=True)
+                    runs.write_json(run_dir / "methods" / (name.replace(" ", "_").replace("/", "_") + ".json"), result)
+                done.append((name, result))
+            return done
 
-        items = list(method_configs.items())
         if parallel <= 1:
-            done = [train_one(item) for item in items]
+            done = [train_group(group) for group in groups]
         else:
             with ThreadPoolExecutor(max_workers=parallel) as pool:
-                done = list(pool.map(train_one, items))
-    return dict(done)
+                done = list(pool.map(train_group, groups))
+    results = dict(item for group in done for item in group)
+    return {name: results[name] for name in method_configs}  # in the order asked for
+
+
+def vmap_groups(method_configs: Mapping[str, Any]) -> list:
+    """The methods in groups that can train as one program: same config class, differing only
+    in its ``VMAPPABLE`` fields (:mod:`hid_jax.sweep`); groups in order of first appearance."""
+    groups: Dict[Any, list] = {}
+    for name, config in method_configs.items():
+        vmappable = getattr(type(config), "VMAPPABLE", ())
+        key = (type(config),) + tuple((f.name, getattr(config, f.name)) for f in dataclasses.fields(config)
+                                      if f.name not in vmappable)
+        groups.setdefault(key, []).append((name, config))
+    return list(groups.values())
 
 
 def summarise(env, config: Any, metrics: Dict[str, Any], wall_clock_s: float, seeds: int,

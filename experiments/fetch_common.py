@@ -350,7 +350,7 @@ def main(task: str, experiment: str, methods: Mapping[str, Method], figure_keys:
     # env (in the fingerprint) and eval_episodes (in the trainer config).
     with runs.exit_codes(run_dir), training.stop_on_signals():
         results = common.run_methods(env, configs, exp.seeds, exp.seed, parallel=exp.parallel_methods,
-                                     run_dir=run_dir, make_trainer=make_trainer, status=status,
+                                     vmap_methods=exp.vmap_methods, run_dir=run_dir, make_trainer=make_trainer, status=status,
                                      eval_fingerprint="trainer default eval key", **exp.checkpointing())
     at_paper_budget = exp.steps == PAPER_STEPS
     rows = []

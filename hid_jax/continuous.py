@@ -49,7 +49,7 @@ same data reuse per transition.  ``replay_ratio`` reports the value of a config.
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Callable, Dict, NamedTuple, Optional, Sequence, Tuple
+from typing import Any, Callable, ClassVar, Dict, NamedTuple, Optional, Sequence, Tuple
 
 import flax.linen as nn
 import jax
@@ -109,6 +109,9 @@ class ContinuousConfig(MethodFlags):
     k_growth_window: int = 100
     # --- networks
     hidden: Tuple[int, ...] = (256, 256, 256)
+
+    VMAPPABLE: ClassVar[Tuple[str, ...]] = ("her_prob", "hid_weight", "gamma", "actor_lr", "critic_lr", "polyak",
+                                            "action_l2", "random_eps", "noise_eps", "hid_lr", "k_growth_threshold")
 
     def validate(self) -> None:
         def bad(field, why):

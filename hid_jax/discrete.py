@@ -21,7 +21,7 @@ evaluation on a fixed set of start states.
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Callable, Dict, NamedTuple, Optional, Tuple
+from typing import Any, Callable, ClassVar, Dict, NamedTuple, Optional, Tuple
 
 import jax
 import jax.numpy as jnp
@@ -77,6 +77,9 @@ class DiscreteConfig(hidlib.MethodFlags):
     # --- networks
     hidden: Tuple[int, ...] = (256,)
     vin_conv: str = "auto"  # VIN convolution implementation, see hid_jax.networks.conv3x3
+
+    VMAPPABLE: ClassVar[Tuple[str, ...]] = ("her_prob", "hid_weight", "ir_scale", "gamma", "lr", "epsilon",
+                                            "hid_lr", "k_growth_threshold", "rnd_threshold", "rnd_lr")
 
     def validate(self) -> None:
         def bad(field, why):

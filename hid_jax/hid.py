@@ -20,7 +20,7 @@ Every TEST also rejects a pair whose goal s_t already achieves (0 steps).
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Callable, Dict, Optional, Tuple, Union
+from typing import Any, Callable, ClassVar, Dict, Optional, Tuple, Union
 
 import jax
 import jax.numpy as jnp
@@ -35,6 +35,10 @@ TESTS = ("interaction", "rnd", "ground_truth", "one_step")
 
 class MethodFlags:
     """Derived flags shared by the trainers' configs (fields ``rl``, ``hid``, ``combine``)."""
+
+    # Fields that make_train uses only in arithmetic, so configs differing in them can train as
+    # one program (hid_jax.sweep.vmap_configs); each trainer's config lists its own.
+    VMAPPABLE: ClassVar[Tuple[str, ...]] = ()
 
     @property
     def uses_rl(self) -> bool:
@@ -69,9 +73,11 @@ class MethodFlags:
         """Validate the config against ``env`` for ``make_train`` of ``trainer``; the action space.
 
         Raises ValueError for an action space that is not a ``space_type`` or a ground-truth
-        TEST on an env without ``steps_to`` (the true distances it needs).
+        TEST on an env without ``steps_to`` (the true distances it needs).  A config with traced
+        fields is not validated again: ``sweep.vmap_configs`` validated each of its rows.
         """
-        self.validate()
+        if not any(isinstance(getattr(self, f), jax.core.Tracer) for f in self.VMAPPABLE):
+            self.validate()
         space = env.spec.action_space
         if not isinstance(space, space_type):
             raise ValueError(f"make_train ({trainer}) needs a {space_type.__name__} action space, "

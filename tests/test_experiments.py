@@ -110,3 +110,23 @@ def test_bitflip_resume_continues_to_the_same_result(tmp_path):
         with pytest.raises(SystemExit) as e:
             bitflip.main(argv)
         assert e.value.code == 2
+
+
+def test_bitflip_vmapped_methods_match_separate_runs_and_resume(tmp_path):
+    """Two HER+wID weights train as one program (--vmap-methods, the default): the numbers of
+    separate runs, the group named in each result, and a resumed group ends as an unbroken one."""
+    common = ["--preset", "quick", "--n-bits", "4", "--eval-every", "5", "--methods", "HER+0.01ID,HER+0.10ID",
+              "--seeds", "2", "--checkpoint-every", "1"]
+    alone = bitflip.main(common + ["--frames", "1120", "--vmap-methods", "false", "--out", str(tmp_path / "alone")])
+    full = bitflip.main(common + ["--frames", "1120", "--out", str(tmp_path / "full")])
+    for name, r in alone["methods"].items():
+        assert "trained_with" not in r
+        assert full["methods"][name]["trained_with"] == ["HER+0.01ID", "HER+0.10ID"]
+        for key in ("success_mean", "return_last100_mean"):
+            assert full["methods"][name][key] == pytest.approx(r[key], abs=1e-4), (name, key)
+    assert (tmp_path / "full" / "checkpoints" / "HER+0.01ID_+_HER+0.10ID").is_dir()
+    bitflip.main(common + ["--frames", "560", "--out", str(tmp_path / "part")])
+    resumed = bitflip.main(["--resume", str(tmp_path / "part"), "--frames", "1120"])
+    for name, r in full["methods"].items():
+        for key in ("success_mean", "return_last100_mean", "env_steps"):
+            assert resumed["methods"][name][key] == r[key], (name, key)

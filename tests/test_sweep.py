@@ -1,0 +1,59 @@
+"""Configs vmapped as one program (hid_jax.sweep) reproduce the runs made one by one."""
+
+import dataclasses
+
+import jax
+import numpy as np
+import pytest
+
+import envs
+from hid_jax import sweep
+from hid_jax.discrete import DiscreteConfig, make_train, run
+
+BASE = dict(num_envs=8, num_iterations=8, eval_every=4, updates_per_iteration=8, gamma=0.98, batch_size=64,
+            hid_batch_size=64, hid_lr=1e-3, replay_transitions=2000, hid_buffer_size=2000)
+
+
+@pytest.fixture(scope="module")
+def bitflip5():
+    return envs.make("BitFlip", n_bits=5, episode_length=8)
+
+
+def test_vmapped_configs_equal_separate_runs(bitflip5):
+    """DQN, DQN+HER and HER+ID(w) with two weights: four configs, one program, the same numbers."""
+    configs = [DiscreteConfig(**BASE, rl="dqn", hid="pchid", combine="average", her_prob=p, hid_weight=w)
+               for p, w in ((0.0, 0.1), (0.8, 0.1), (0.8, 0.03), (0.8, 0.1))]
+    keys = jax.random.split(jax.random.key(0), 2)
+    trainer = sweep.vmap_configs(lambda c: make_train(bitflip5, c), configs)
+    _, stacked = run(trainer, keys)
+    assert stacked["eval_success"].shape == (2, 2, 4)  # seeds, chunks, configs
+    per_config = sweep.split(stacked, len(configs))
+    for config, got in zip(configs, per_config):
+        _, alone = run(make_train(bitflip5, config), keys)
+        for name in ("episode_return", "td_loss", "hid_loss"):
+            np.testing.assert_allclose(got["train"][name], alone["train"][name], rtol=2e-4, atol=1e-5, err_msg=name)
+        np.testing.assert_allclose(got["eval_success"], alone["eval_success"], atol=1e-6)
+    # Equal hyperparameters, shared seed keys: identical runs; different ones really differ.
+    np.testing.assert_array_equal(per_config[1]["train"]["td_loss"], per_config[3]["train"]["td_loss"])
+    assert not np.allclose(per_config[0]["train"]["td_loss"], per_config[1]["train"]["td_loss"])
+
+
+def test_only_vmappable_fields_may_differ(bitflip5):
+    build = lambda c: make_train(bitflip5, c)
+    with pytest.raises(ValueError, match=r"fields \['k_max'\] differ"):
+        sweep.vmap_configs(build, [DiscreteConfig(**BASE, hid="pchid", k_max=1), DiscreteConfig(**BASE, hid="pchid", k_max=3)])
+    with pytest.raises(ValueError, match="at least one"):
+        sweep.vmap_configs(build, [])
+
+
+def test_each_row_is_validated(bitflip5):
+    good = DiscreteConfig(**BASE, rl="dqn")
+    with pytest.raises(ValueError, match="her_prob"):
+        sweep.vmap_configs(lambda c: make_train(bitflip5, c), [good, dataclasses.replace(good, her_prob=1.5)])
+
+
+def test_differing_fields_in_declaration_order():
+    a = DiscreteConfig(rl="dqn")
+    b = dataclasses.replace(a, epsilon=0.3, her_prob=0.8)
+    assert sweep.differing_fields([a, b]) == ["her_prob", "epsilon"]
+    assert sweep.differing_fields([a, a]) == []
