@@ -123,6 +123,10 @@ class FetchExperiment(common.ExperimentConfig):
     seeds: int = field(3, "seeds, trained in parallel under vmap")
     methods: str = field("all", "comma-separated method names or figure keys")
     parallel_methods: int = field(4, "methods trained at once (host threads); >1 helps on a GPU")
+    # Off here: a Fetch method fills a GPU by itself, and experiments.render restores one
+    # method's checkpoint, not a group's.
+    vmap_methods: bool = field(False, "train methods that differ only in numeric hyperparameters as one vmapped "
+                                      "program (experiments.render cannot render such a group's methods)")
     steps: int = field(PAPER_STEPS, "env steps per seed and method (a multiple of --num-envs x 50)")
     num_envs: int = field(40, "episodes collected in parallel per iteration and seed")
     eval_every: int = field(25, "iterations between evaluations (one progress update each)")

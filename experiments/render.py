@@ -192,6 +192,11 @@ def choose(run: Run, method: Optional[str], seed_index: int) -> str:
         raise RenderError(f"unknown method {method!r} for {run.experiment}; methods with a checkpoint in "
                           f"{run.path}: {', '.join(run.methods) or '(none)'}")
     if method not in run.methods:
+        grouped = [fp["method"] for fp in _checkpoint_fingerprints(run.path)
+                   if isinstance(fp.get("method"), list) and method in fp["method"]]
+        if grouped:
+            raise RenderError(f"{method!r} trained in one vmapped program with {grouped[0]} (--vmap-methods true); "
+                              "rendering a method of such a group is not supported: train it with --vmap-methods false")
         raise RenderError(f"no checkpoint for {method!r} in {runs.checkpoint_dir(run.path, method)}; methods with "
                           f"a checkpoint: {', '.join(run.methods) or '(none)'}")
     exp = run.options

@@ -9,6 +9,7 @@ restored runner is compared leaf by leaf with the saved one.
 """
 
 import json
+import shutil
 import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # as experiments/render.py; before MuJoCo is imported where possible
@@ -67,6 +68,14 @@ def test_errors_exit_2_before_compiling(tiny_run, tmp_path, capsys, monkeypatch)
     _exit_2([str(tmp_path), "--out", gif], capsys, "not a run folder")
     _exit_2([str(run_dir), "--method", "Nope", "--out", gif], capsys, "unknown method 'Nope'", METHOD)
     _exit_2([str(run_dir), "--method", "PCHID", "--out", gif], capsys, "no checkpoint for 'PCHID'", METHOD)
+    group = runs.checkpoint_dir(run_dir, "PCHID + PCHID+HER")  # as run_methods names a vmapped group's
+    group.mkdir(parents=True)
+    saved = checkpoint.read_fingerprint(runs.checkpoint_dir(run_dir, METHOD))
+    (group / checkpoint.FINGERPRINT_FILE).write_text(json.dumps(dict(saved, method=["PCHID", "PCHID+HER"])))
+    try:
+        _exit_2([str(run_dir), "--method", "PCHID", "--out", gif], capsys, "one vmapped program", "--vmap-methods false")
+    finally:
+        shutil.rmtree(group)
     _exit_2([str(run_dir), "--seed-index", "2", "--out", gif], capsys, "--seed-index 2", "2 seed(s)")
     _exit_2([str(run_dir), "--out", str(tmp_path / "x.avi")], capsys, ".mp4 or .gif")
     monkeypatch.setattr(render, "_have", lambda module: module not in ("imageio_ffmpeg", "PIL", "imageio"))
