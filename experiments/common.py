@@ -111,7 +111,8 @@ def run_methods(env, method_configs: Mapping[str, Any], seeds: int, seed: int,
                 vmap_methods: bool = False) -> Dict[str, Dict[str, Any]]:
     """Train every method (all seeds in parallel under ``vmap``) with a live progress display.
 
-    ``make_trainer(name, config)`` builds a method's trainer (default: the discrete
+    ``make_trainer(name, config)`` builds a method's trainer (a vmapped group builds every
+    member with its first member's name, so the name may pick the family, not the numbers; default: the discrete
     trainer with ``eval_states`` / ``eval_budget`` / ``eval_steps``); ``status(name,
     config, chunk_index, metrics)`` is its progress line after each chunk;
     ``env_steps_per_iteration(config)`` goes to :func:`summarise`.
@@ -123,11 +124,12 @@ def run_methods(env, method_configs: Mapping[str, Any], seeds: int, seed: int,
     written to ``run_dir/methods/NAME.json`` as soon as it finishes.
 
     With ``run_dir``, every method checkpoints its complete training state to
-    ``run_dir/checkpoints/NAME`` every ``checkpoint_every`` chunks, at the end and on
+    ``run_dir/checkpoints/NAME`` (a vmapped group: ``A_+_B``) every ``checkpoint_every`` chunks, at the end and on
     SIGINT/SIGTERM (:mod:`hid_jax.training`), and logs each evaluation to
     ``run_dir/metrics.jsonl`` / ``.csv``; ``resume`` continues every method from its
     latest checkpoint (a method never checkpointed starts afresh), refusing one made with
-    another config, env or evaluation set (``eval_fingerprint``, default the eval states).
+    another config, env or evaluation set (``eval_fingerprint``, default the eval states) or
+    checkpointed in another group (:func:`check_resume_grouping`).
 
     With several processes (:func:`join_processes`) every process makes this call and trains
     over one mesh of all their devices; methods then train one after another whatever
@@ -137,7 +139,7 @@ def run_methods(env, method_configs: Mapping[str, Any], seeds: int, seed: int,
     ``vmap_methods`` trains methods whose configs differ only in numeric hyperparameters
     (:func:`vmap_groups`) as one program, stacked under ``vmap`` (:mod:`hid_jax.sweep`): the same
     numbers as one by one, for about the cost of one on a GPU that small methods leave idle.
-    Such a group checkpoints as one (``checkpoints/A + B``); each method's result names its
+    Such a group checkpoints as one (``checkpoints/A_+_B``); each method's result names its
     group in ``trained_with`` and carries the group's wall-clock.
     """
     from concurrent.futures import ThreadPoolExecutor
@@ -152,6 +154,8 @@ def run_methods(env, method_configs: Mapping[str, Any], seeds: int, seed: int,
     total_chunks = sum(c.num_iterations // c.eval_every for c in method_configs.values())
     keys = jax.random.split(jax.random.key(seed), seeds)
     groups = vmap_groups(method_configs) if vmap_methods else [[item] for item in method_configs.items()]
+    if run_dir is not None and resume:
+        check_resume_grouping(run_dir, groups)
     with runs.Progress(total_chunks, "starting") as progress:
 
         def train_group(group):
@@ -217,6 +221,32 @@ def run_methods(env, method_configs: Mapping[str, Any], seeds: int, seed: int,
                 done = list(pool.map(train_group, groups))
     results = dict(item for group in done for item in group)
     return {name: results[name] for name in method_configs}  # in the order asked for
+
+
+def check_resume_grouping(run_dir: Path, groups: list) -> None:
+    """CheckpointError if a method to resume was checkpointed in another group than it would
+    train in now (``--vmap-methods`` or ``--methods`` changed): it would silently start afresh."""
+    saved_in: Dict[str, tuple] = {}  # method -> (checkpoint folder, the methods saved there)
+    root = Path(run_dir) / runs.CHECKPOINTS
+    for d in sorted(root.iterdir()) if root.is_dir() else []:
+        try:
+            method = checkpoint.read_fingerprint(d).get("method")
+        except checkpoint.CheckpointError:
+            continue
+        members = method if isinstance(method, list) else [method]
+        for name in members:
+            saved_in[name] = (d, members)
+    for group in groups:
+        names = [n for n, _ in group]
+        here = runs.checkpoint_dir(run_dir, " + ".join(names))
+        for name in names:
+            if name in saved_in and saved_in[name][0] != here:
+                folder, members = saved_in[name]
+                how = "alone" if len(names) == 1 else f"vmapped with {[n for n in names if n != name]}"
+                raise checkpoint.CheckpointError(
+                    f"{name!r} was checkpointed in {folder}, but would now train {how}: resume with "
+                    f"--vmap-methods {'true' if len(members) > 1 else 'false'} and --methods {','.join(members)} "
+                    "among the methods, as the run was made")
 
 
 def vmap_groups(method_configs: Mapping[str, Any]) -> list:

@@ -9,8 +9,8 @@ Why: a small method (GridWorld: batch 32 x 10 seeds) is bound by kernel launches
 arithmetic, so one more vmap axis costs a GPU little more than one config and saves a whole
 run per extra config.  As in rejax, the hyperparameters become array leaves of the config:
 every config is first built concretely (so each is validated as usual), then
-``make_train`` is traced once with the differing fields as tracers (validation skips a
-traced config, see :func:`is_traced`).
+``make_train`` is traced with the differing fields as tracers (``MethodFlags.checked_action_space``
+skips validating a config with traced fields).
 
 Which fields may differ: the config class's ``VMAPPABLE``, the fields its ``make_train`` uses
 only in arithmetic (never to pick a code path or a shape); any other difference raises.
@@ -27,11 +27,6 @@ import jax
 import jax.numpy as jnp
 
 from hid_jax.training import Trainer
-
-
-def is_traced(config: Any) -> bool:
-    """Whether any field of the dataclass ``config`` is a tracer (built inside :func:`vmap_configs`)."""
-    return any(isinstance(getattr(config, f.name), jax.core.Tracer) for f in dataclasses.fields(config))
 
 
 def differing_fields(configs: Sequence[Any]) -> List[str]:
@@ -74,17 +69,20 @@ def vmap_configs(make_train: Callable[[Any], Trainer], configs: Sequence[Any]) -
         with jax.ensure_compile_time_eval():
             return make_train(dataclasses.replace(configs[0], **row))
 
-    def init(key):
-        return jax.vmap(lambda row: traced(row).init(key))(values)
+    n = len(configs)
+
+    def init(key):  # axis_size: identical configs leave no differing field to map over
+        return jax.vmap(lambda row: traced(row).init(key), axis_size=n)(values)
 
     def chunk(runner):
-        return jax.vmap(lambda row, r: traced(row).chunk(r))(values, runner)
+        return jax.vmap(lambda row, r: traced(row).chunk(r), axis_size=n)(values, runner)
 
-    return Trainer(init=init, chunk=chunk, config=base.config, num_chunks=base.num_chunks, policy=None)
+    return Trainer(init=init, chunk=chunk, config=base.config, num_chunks=base.num_chunks, policy=None,
+                   stacked_axes=1)
 
 
 def split(tree: Any, num_configs: int, axis: int = 2) -> List[Any]:
     """Per-config slices of a stacked pytree: ``axis`` 2 for :func:`training.run`'s metrics
     (seeds, chunks, configs, ...), 1 for its runner (seeds, configs, ...), 0 for one chunk's
     metrics of one seed."""
-    return [jax.tree.map(lambda x: jnp.take(x, i, axis=axis), tree) for i in range(num_configs)]
+    return [jax.tree.map(lambda x: x.take(i, axis=axis), tree) for i in range(num_configs)]  # numpy stays numpy

@@ -44,6 +44,7 @@ class Trainer(NamedTuple):
     config: Any
     num_chunks: int
     policy: Optional[Callable[[Any, Any], jax.Array]] = None
+    stacked_axes: int = 0  # axes init stacks in front of one runner (hid_jax.sweep.vmap_configs: 1)
 
 
 def chunked_trainer(init: Callable[[jax.Array], Any], iteration: Callable[[Any, Any], Tuple[Any, Dict]],
@@ -167,7 +168,7 @@ def _jitted(trainer: Trainer, mesh: Optional[jax.sharding.Mesh] = None):
         except AttributeError:  # e.g. a bound method: no cache
             pass
     if mesh not in cached[1]:
-        place = lambda runner: _constrain(runner, parallel.runner_shardings(runner, mesh))
+        place = lambda runner: _constrain(runner, parallel.runner_shardings(runner, mesh, 1 + trainer.stacked_axes))
         rep = parallel.replicated(mesh)
 
         def init(keys):
@@ -214,7 +215,7 @@ def run(trainer: Trainer, keys: jax.Array, on_chunk: Optional[Callable[[int, Dic
     abstract = jax.eval_shape(init, keys)  # traced, not compiled: capacities checked, a refused resume costs no compile
     with jax.set_mesh(mesh):
         abstract_metrics = jax.eval_shape(chunk, abstract)[1]  # the batch sizes are checked here, before compiling
-    shardings = parallel.runner_shardings(abstract, mesh)
+    shardings = parallel.runner_shardings(abstract, mesh, 1 + trainer.stacked_axes)
     # init's outputs may name a replicated leaf P(None) where the chunk's say P(): equal placements,
     # unequal jit cache keys.  One parallel.put gives every runner (fresh, restored) the chunk's.
     fresh = lambda: parallel.put(init(keys), shardings)

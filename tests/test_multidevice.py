@@ -67,6 +67,8 @@ def test_discrete_four_devices_match_one(tmp_path):
     assert r["resume_new_cache_entries"] == 0  # the restored (sharded) runner reuses the compiled chunk
     assert r["restored_buffer_leaves"] == r["buffer_leaves"]
     assert r["distributed_noop"] is False
+    assert r["sweep_buffer_shards"] == [DEVICES]
+    assert r["sweep_max_abs_diff_metrics"] < 1e-5 and r["sweep_first_vs_alone"] < 1e-4
 
 
 def test_continuous_four_devices_match_one(tmp_path):
@@ -166,6 +168,20 @@ def _job(kind: str, out: Path) -> dict:
         result["indivisible_batch_error"] = error_of(dataclasses.replace(config, batch_size=6))
         result["indivisible_capacity_error"] = error_of(dataclasses.replace(config, hid_buffer_size=510))
         result["distributed_noop"] = parallel.initialize_distributed()  # no coordinator set: single process
+
+        # configs vmapped as one program (hid_jax.sweep): the runner gains a configs axis in front
+        # of the buffers' sharded axis; still 4 shards, the result of 1 device and of the lone config
+        from hid_jax import sweep
+
+        pair = sweep.vmap_configs(make, [config, dataclasses.replace(config, hid_weight=0.03)])
+        runner_s4, metrics_s4 = training.run(pair, keys, mesh=mesh4)
+        _, metrics_s1 = training.run(pair, keys, devices=jax.devices()[:1])
+        s4, s1 = flat(metrics_s4), flat(metrics_s1)
+        result["sweep_max_abs_diff_metrics"] = max(_maxdiff(s4[k], s1[k]) for k in s4)
+        first = flat(sweep.split(metrics_s4, 2)[0])
+        result["sweep_first_vs_alone"] = max(_maxdiff(first[k], m4[k]) for k in m4)
+        result["sweep_buffer_shards"] = sorted({v[0] for k, v in parallel.describe(runner_s4).items()
+                                                if "replay.data" in k or "hid_buffer.data" in k})
 
         # resume under 4 devices: 2 chunks, stop, resume to 4 == 4 uninterrupted (bit for bit)
         half = trainer._replace(num_chunks=2, config=dataclasses.replace(config, num_iterations=2 * config.eval_every))

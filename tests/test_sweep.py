@@ -57,3 +57,12 @@ def test_differing_fields_in_declaration_order():
     b = dataclasses.replace(a, epsilon=0.3, her_prob=0.8)
     assert sweep.differing_fields([a, b]) == ["her_prob", "epsilon"]
     assert sweep.differing_fields([a, a]) == []
+
+
+def test_identical_configs_stack_too(bitflip5):
+    """No field differs (nothing to map over): still one runner per config, on the configs axis."""
+    config = DiscreteConfig(**BASE, rl="dqn")
+    trainer = sweep.vmap_configs(lambda c: make_train(bitflip5, c), [config, config, config])
+    runner = jax.eval_shape(trainer.init, jax.random.key(0))
+    assert runner.iteration.shape == (3,) and trainer.stacked_axes == 1
+    assert jax.eval_shape(trainer.chunk, runner)[1]["eval_success"].shape == (3,)
