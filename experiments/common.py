@@ -171,7 +171,7 @@ def run_methods(env, method_configs: Mapping[str, Any], seeds: int, seed: int,
                              else env_steps_per_iteration(config))
             spec, logs, start_chunk = None, [None] * len(group), 0
             if run_dir is not None:
-                ckpt_dir = runs.checkpoint_dir(run_dir, " + ".join(names))
+                ckpt_dir = runs.group_checkpoint_dir(run_dir, names)
                 latest = checkpoint.latest_step(ckpt_dir) if resume else None  # None: never checkpointed
                 start_chunk = latest or 0
                 fingerprint = (eval_states, eval_budget, eval_steps) if eval_fingerprint is None else eval_fingerprint
@@ -210,7 +210,7 @@ def run_methods(env, method_configs: Mapping[str, Any], seeds: int, seed: int,
                     result["trained_with"] = names  # one program: the wall-clock is the group's
                 if run_dir is not None and runs.is_primary():
                     (run_dir / "methods").mkdir(exist_ok=True)
-                    runs.write_json(run_dir / "methods" / (name.replace(" ", "_").replace("/", "_") + ".json"), result)
+                    runs.write_json(run_dir / "methods" / (runs.safe_name(name) + ".json"), result)
                 done.append((name, result))
             return done
 
@@ -227,18 +227,13 @@ def check_resume_grouping(run_dir: Path, groups: list) -> None:
     """CheckpointError if a method to resume was checkpointed in another group than it would
     train in now (``--vmap-methods`` or ``--methods`` changed): it would silently start afresh."""
     saved_in: Dict[str, tuple] = {}  # method -> (checkpoint folder, the methods saved there)
-    root = Path(run_dir) / runs.CHECKPOINTS
-    for d in sorted(root.iterdir()) if root.is_dir() else []:
-        try:
-            method = checkpoint.read_fingerprint(d).get("method")
-        except checkpoint.CheckpointError:
-            continue
-        members = method if isinstance(method, list) else [method]
+    for folder, fingerprint in checkpoint.read_fingerprints(Path(run_dir) / runs.CHECKPOINTS):
+        members = checkpoint.fingerprint_methods(fingerprint)
         for name in members:
-            saved_in[name] = (d, members)
+            saved_in[name] = (folder, members)
     for group in groups:
         names = [n for n, _ in group]
-        here = runs.checkpoint_dir(run_dir, " + ".join(names))
+        here = runs.group_checkpoint_dir(run_dir, names)
         for name in names:
             if name in saved_in and saved_in[name][0] != here:
                 folder, members = saved_in[name]

@@ -97,14 +97,7 @@ class Run:
 
 
 def _checkpoint_fingerprints(path: Path) -> List[Dict[str, Any]]:
-    out = []
-    root = path / runs.CHECKPOINTS
-    for d in sorted(root.iterdir()) if root.is_dir() else []:
-        try:
-            out.append(checkpoint.read_fingerprint(d))
-        except checkpoint.CheckpointError:
-            continue
-    return out
+    return [fp for _, fp in checkpoint.read_fingerprints(path / runs.CHECKPOINTS)]
 
 
 def _experiment_of(path: Path) -> str:
@@ -192,8 +185,8 @@ def choose(run: Run, method: Optional[str], seed_index: int) -> str:
         raise RenderError(f"unknown method {method!r} for {run.experiment}; methods with a checkpoint in "
                           f"{run.path}: {', '.join(run.methods) or '(none)'}")
     if method not in run.methods:
-        grouped = [fp["method"] for fp in _checkpoint_fingerprints(run.path)
-                   if isinstance(fp.get("method"), list) and method in fp["method"]]
+        grouped = [members for members in map(checkpoint.fingerprint_methods, _checkpoint_fingerprints(run.path))
+                   if len(members) > 1 and method in members]
         if grouped:
             raise RenderError(f"{method!r} trained in one vmapped program with {grouped[0]} (--vmap-methods true); "
                               "rendering a method of such a group is not supported: train it with --vmap-methods false")

@@ -122,6 +122,25 @@ def read_fingerprint(directory) -> Dict[str, Any]:
         raise CheckpointError(f"{path} is unreadable ({err})") from err
 
 
+def read_fingerprints(root) -> List[Tuple[Path, Dict[str, Any]]]:
+    """(folder, saved fingerprint) of every checkpoint folder under ``root`` (e.g. a run's
+    ``checkpoints/``), sorted; folders without a readable fingerprint are skipped."""
+    root = Path(root)
+    out = []
+    for d in sorted(root.iterdir()) if root.is_dir() else []:
+        try:
+            out.append((d, read_fingerprint(d)))
+        except CheckpointError:
+            continue
+    return out
+
+
+def fingerprint_methods(fingerprint: Mapping[str, Any]) -> List[str]:
+    """The methods a checkpoint holds: its fingerprint's ``method``, a name or (a vmapped group) a list."""
+    method = fingerprint.get("method")
+    return list(method) if isinstance(method, list) else [method]
+
+
 # ------------------------------------------------------------------ fingerprints
 
 def _normalise(x: Any) -> Any:

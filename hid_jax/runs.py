@@ -151,6 +151,11 @@ def checkpoint_dir(run_dir: Path, method: str) -> Path:
     return Path(run_dir) / CHECKPOINTS / safe_name(method)
 
 
+def group_checkpoint_dir(run_dir: Path, methods: Sequence[str]) -> Path:
+    """The checkpoint folder of methods trained as one program (one method: its own folder)."""
+    return checkpoint_dir(run_dir, " + ".join(methods))
+
+
 def safe_name(name: str) -> str:
     return name.replace(" ", "_").replace("/", "_")
 

@@ -75,8 +75,9 @@ JOBS
       python3 -m benchmarks.merge_results "$out/profile.json" /tmp/par/*.json
       tar czf "$out/profile_logs.tgz" -C /tmp/par . ;;
     gridworld_sweep)
-      # The 16x16 paper sweep: 14 methods x 10 seeds x 500 episodes. GRIDWORLD_PARALLEL methods
-      # train at once (default all 14); with fewer, the rest start as threads free up, in
+      # The 16x16 paper sweep: 14 methods x 10 seeds x 500 episodes, 10 programs (methods that
+      # differ only in numbers train as one, --vmap-methods). GRIDWORLD_PARALLEL programs train
+      # at once (default 14, i.e. all); with fewer, the rest start as threads free up, in
       # --methods order ("all" = METHODS order: Fig. 3a, then the TESTs, then Fig. 5a), so a call
       # cut short by GRIDWORLD_LIMIT still returns the first methods whole. The log's last 60 lines go in the tarball.
       lim "${GRIDWORLD_LIMIT:-540}" python3 -m experiments.gridworld --preset paper --methods "${GRIDWORLD_METHODS:-all}" \

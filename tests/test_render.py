@@ -68,7 +68,7 @@ def test_errors_exit_2_before_compiling(tiny_run, tmp_path, capsys, monkeypatch)
     _exit_2([str(tmp_path), "--out", gif], capsys, "not a run folder")
     _exit_2([str(run_dir), "--method", "Nope", "--out", gif], capsys, "unknown method 'Nope'", METHOD)
     _exit_2([str(run_dir), "--method", "PCHID", "--out", gif], capsys, "no checkpoint for 'PCHID'", METHOD)
-    group = runs.checkpoint_dir(run_dir, "PCHID + PCHID+HER")  # as run_methods names a vmapped group's
+    group = runs.group_checkpoint_dir(run_dir, ["PCHID", "PCHID+HER"])  # a vmapped group's folder
     group.mkdir(parents=True)
     saved = checkpoint.read_fingerprint(runs.checkpoint_dir(run_dir, METHOD))
     (group / checkpoint.FINGERPRINT_FILE).write_text(json.dumps(dict(saved, method=["PCHID", "PCHID+HER"])))
