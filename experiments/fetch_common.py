@@ -133,11 +133,15 @@ class FetchExperiment(common.ExperimentConfig):
     eval_episodes: int = field(200, "fixed evaluation episodes (deterministic policy; >= 100)")
     updates_per_iteration: int = field(40, "DDPG gradient steps per iteration (baselines: 40 per cycle)")
     batch_size: int = field(4864, "DDPG batch (baselines: 256 per worker x 19 workers, gradients averaged)")
+    target_update_every: int = field(40, "DDPG gradient steps between polyak updates of the targets "
+                                         "(baselines: 40, once per cycle)")
     hidden: Tuple[int, ...] = field((256, 256, 256), "DDPG actor / critic / HID hidden layers")
     replay_transitions: int = field(0, "DDPG replay capacity in transitions; 0 = every step of the run")
     hid_batch_size: int = field(256, "HID batch per gradient step")
     hid_buffer_size: int = field(200_000, "HID buffer (PEHID: merged; PCHID: per k)")
     k_max: int = field(3, "largest k of the k-step HID pairs (PEHID: fixed; PCHID: the cap of K)")
+    test_fraction: float = field(1.0, "share of each k's pairs the Interaction TEST rolls, those that can pass "
+                                      "first (1 = all; on Fetch most pairs are trivial, so 0.25 is usually exact)")
     hid_weight: float = field(1.0, "weight of the HID loss in the joint methods")
     batching: str = field("auto", "how a batch of envs is stepped: vmap, sequential (lax.map; fast to compile "
                                   "on a CPU) or auto (sequential on a CPU backend, vmap elsewhere)")
@@ -150,12 +154,14 @@ class FetchExperiment(common.ExperimentConfig):
 
     def validate(self) -> None:
         super().validate()
-        for name in ("steps", "num_envs", "eval_every", "updates_per_iteration", "batch_size", "hid_batch_size",
-                     "hid_buffer_size", "k_max"):
+        for name in ("steps", "num_envs", "eval_every", "updates_per_iteration", "target_update_every", "batch_size",
+                     "hid_batch_size", "hid_buffer_size", "k_max"):
             if getattr(self, name) < 1:
                 raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
         if self.eval_episodes < 100:
             raise ValueError(f"--eval-episodes must be >= 100 (Plappert et al.), got {self.eval_episodes}")
+        if not 0.0 < self.test_fraction <= 1.0:
+            raise ValueError(f"--test-fraction must be in (0, 1], got {self.test_fraction}")
         if self.hid_weight < 0:
             raise ValueError(f"--hid-weight must be >= 0, got {self.hid_weight}")
         if self.replay_transitions < 0:
@@ -189,10 +195,10 @@ def method_config(method: Method, exp: FetchExperiment) -> Any:
                                   hid_buffer_size=exp.hid_buffer_size)
     if method.family == "ddpg":
         values.update(updates_per_iteration=exp.updates_per_iteration, batch_size=exp.batch_size, hidden=exp.hidden,
-                      replay_transitions=exp.replay_transitions or exp.steps)
+                      target_update_every=exp.target_update_every, replay_transitions=exp.replay_transitions or exp.steps)
     values.update(method.overrides)
     if values.get("hid", "none") != "none":
-        values["k_max"] = exp.k_max
+        values.update(k_max=exp.k_max, test_fraction=exp.test_fraction)
         if values.get("rl") != "none" and values.get("combine", "joint") == "joint":
             values["hid_weight"] = exp.hid_weight
     names = {f.name for f in dataclasses.fields(cls)}

@@ -19,8 +19,8 @@ One iteration is
 
     rollout (num_envs episodes, behaviour policy) -> update the observation/goal
     normaliser -> add to the episode replay -> relabel (all k-step HID pairs) ->
-    TEST -> add to the HID buffer -> ``updates_per_iteration`` gradient steps ->
-    one polyak update of the target networks
+    TEST -> add to the HID buffer -> ``updates_per_iteration`` gradient steps, with a
+    polyak update of the target networks after every ``target_update_every`` of them
 
 inside ``lax.scan``; ``chunk`` runs ``eval_every`` iterations and then evaluates
 the deterministic policy on a fixed set of ``eval_episodes`` freshly sampled
@@ -31,7 +31,11 @@ the action box, critic on ``[obs, goal, action / max_u]``, running normalisation
 observations and goals clipped to +-5, target Q clipped to ``[-1/(1-gamma), 0]``,
 action L2 penalty on the unit-scale action, exploration with probability
 ``random_eps`` a uniform random action and otherwise actor + N(0, noise_eps),
-polyak-averaged targets updated once per iteration (baselines: once per cycle).
+polyak-averaged targets updated every ``target_update_every`` gradient steps
+(baselines: once per cycle of 40 steps).  Counting target updates in gradient steps,
+not iterations, keeps the target's pace when an iteration collects thousands of
+episodes and takes hundreds of gradient steps: once per iteration, a FetchPush run of
+256 envs x 200 updates made 60 target updates in 768k env steps and did not learn.
 
 Update-to-data ratio for parallel envs.  The reference cycle collects 38 episodes
 (2 per worker x 19 workers) and then takes 40 gradient steps of 256 transitions:
@@ -78,6 +82,7 @@ class ContinuousConfig(MethodFlags):
     her_strategy: str = "future"  # or "final"
     hid: str = "none"
     test: str = "interaction"
+    test_fraction: float = 1.0  # Interaction TEST: share of each k's pairs rolled (hid.interaction_test)
     k_max: int = 1
     combine: str = "joint"
     hid_weight: float = 1.0  # joint: weight of the HID loss; average: weight w of the HID action
@@ -93,6 +98,7 @@ class ContinuousConfig(MethodFlags):
     critic_lr: float = 1e-3
     batch_size: int = 256
     polyak: float = 0.95
+    target_update_every: int = 40  # gradient steps between polyak updates (baselines: one cycle)
     action_l2: float = 1.0
     random_eps: float = 0.3
     noise_eps: float = 0.2
@@ -119,7 +125,8 @@ class ContinuousConfig(MethodFlags):
 
         self.validate_method(bad, RL_CHOICES, HID_CHOICES, TEST_CHOICES, COMBINE_CHOICES,
                              "rl='ddpg' (HER relabels the RL replay)")
-        for f in ("k_max", "num_envs", "num_iterations", "updates_per_iteration", "eval_every", "batch_size",
+        for f in ("k_max", "num_envs", "num_iterations", "updates_per_iteration", "target_update_every",
+                  "eval_every", "batch_size",
                   "hid_batch_size", "hid_buffer_size", "k_growth_window", "replay_transitions"):
             value = getattr(self, f)
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:
@@ -357,12 +364,16 @@ def make_train(env: GoalEnv, config: ContinuousConfig, eval_key: Optional[jax.Ar
     def relabel_and_test(runner: Runner, episodes, key):
         cands = hidlib.make_candidates(env, episodes, c.k_max, runner.schedule.k)
         if c.test == "interaction":
-            passed = hidlib.interaction_test(env, hid_policy, bundle_of(runner), key, cands, c.k_max)
+            passed = hidlib.interaction_test(env, hid_policy, bundle_of(runner), key, cands, c.k_max,
+                                             c.test_fraction)
         elif c.test == "ground_truth":
             passed = hidlib.ground_truth_test(env, cands)
         else:
             passed = hidlib.one_step_test(cands)
-        return hidlib.store_accepted(env, runner.hid_buffer, cands, passed, c.k_max, slot_per_k=pchid)
+        buf, metrics = hidlib.store_accepted(env, runner.hid_buffer, cands, passed, c.k_max, slot_per_k=pchid)
+        if c.test == "interaction":
+            metrics["test_untested"] = hidlib.untested_pairs(cands, c.k_max, c.test_fraction)
+        return buf, metrics
 
     # ---------------------------------------------------------------- one gradient step
     def critic_loss_fn(critic, runner: Runner, x, u, reward, terminal, next_x):
@@ -384,6 +395,9 @@ def make_train(env: GoalEnv, config: ContinuousConfig, eval_key: Optional[jax.Ar
 
     def hid_loss_fn(hid_params, x, u, valid):
         return losses.hid_mse(actor_net.apply(hid_params, x), u, valid)
+
+    def polyak_update(due, target, online):
+        return jax.tree.map(lambda t, p: jnp.where(due, c.polyak * t + (1.0 - c.polyak) * p, t), target, online)
 
     def gradient_step(runner: Runner, key):
         k_rl, k_hid = jax.random.split(key)
@@ -409,6 +423,9 @@ def make_train(env: GoalEnv, config: ContinuousConfig, eval_key: Optional[jax.Ar
             updates, actor_opt = actor_tx.update(a_grads, runner.actor_opt, runner.actor)
             actor = optax.apply_updates(runner.actor, updates)
             runner = runner.replace(actor=actor, actor_opt=actor_opt, critic=critic, critic_opt=critic_opt)
+            due = (runner.gradient_steps + 1) % c.target_update_every == 0
+            runner = runner.replace(actor_target=polyak_update(due, runner.actor_target, runner.actor),
+                                    critic_target=polyak_update(due, runner.critic_target, runner.critic))
             metrics.update(critic_loss=c_loss, actor_loss=a_loss, q_mean=q_mean)
             hid_loss = joint_hid
         if c.uses_hid and not c.shared_network:
@@ -421,9 +438,6 @@ def make_train(env: GoalEnv, config: ContinuousConfig, eval_key: Optional[jax.Ar
                 runner = runner.replace(schedule=hidlib.k_schedule_update(
                     runner.schedule, hid_loss, c.k_max, c.k_growth_threshold, valid=valid[0]))
         return runner.replace(gradient_steps=runner.gradient_steps + 1), metrics
-
-    def polyak_update(target, online):
-        return jax.tree.map(lambda t, p: c.polyak * t + (1.0 - c.polyak) * p, target, online)
 
     # ---------------------------------------------------------------- one iteration
     def iteration(runner: Runner, _):
@@ -440,9 +454,6 @@ def make_train(env: GoalEnv, config: ContinuousConfig, eval_key: Optional[jax.Ar
             metrics.update(test_metrics)
         runner, upd = jax.lax.scan(gradient_step, runner, jax.random.split(k_upd, c.updates_per_iteration))
         metrics.update({name: jnp.mean(v) for name, v in upd.items()})
-        if c.uses_rl:
-            runner = runner.replace(actor_target=polyak_update(runner.actor_target, runner.actor),
-                                    critic_target=polyak_update(runner.critic_target, runner.critic))
         metrics["k"] = runner.schedule.k.astype(jnp.float32)
         return runner.replace(iteration=runner.iteration + 1), metrics
 

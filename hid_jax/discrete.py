@@ -49,6 +49,7 @@ class DiscreteConfig(hidlib.MethodFlags):
     her_strategy: str = "future"  # or "final"
     hid: str = "none"
     test: str = "interaction"
+    test_fraction: float = 1.0  # Interaction TEST: share of each k's pairs rolled (hid.interaction_test)
     k_max: int = 1
     combine: str = "joint"
     hid_weight: float = 1.0  # joint: weight of the HID loss; average: weight w of the HID logits
@@ -224,7 +225,8 @@ def make_train(env: GoalEnv, config: DiscreteConfig, eval_states: Optional[State
         k_active = runner.schedule.k
         cands = hidlib.make_candidates(env, episodes, c.k_max, k_active)
         if c.test == "interaction":
-            passed = hidlib.interaction_test(env, greedy_hid, (runner.q_params, runner.hid_params), key, cands, c.k_max)
+            passed = hidlib.interaction_test(env, greedy_hid, (runner.q_params, runner.hid_params), key, cands,
+                                             c.k_max, c.test_fraction)
         elif c.test == "rnd":
             obs = hidlib.candidate_obs(env, cands)
             novelty = hidlib.rnd_novelty(embed.apply, runner.rnd_target, runner.rnd_params, obs)
@@ -233,7 +235,10 @@ def make_train(env: GoalEnv, config: DiscreteConfig, eval_states: Optional[State
             passed = hidlib.ground_truth_test(env, cands)
         else:
             passed = hidlib.one_step_test(cands)
-        return hidlib.store_accepted(env, runner.hid_buffer, cands, passed, c.k_max, slot_per_k=pchid)
+        buf, metrics = hidlib.store_accepted(env, runner.hid_buffer, cands, passed, c.k_max, slot_per_k=pchid)
+        if c.test == "interaction":
+            metrics["test_untested"] = hidlib.untested_pairs(cands, c.k_max, c.test_fraction)
+        return buf, metrics
 
     # ---------------------------------------------------------------- one gradient step
     def q_loss_fn(q_params, runner: Runner, batch: replay.Transitions, hid_obs, hid_action, hid_valid):

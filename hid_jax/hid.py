@@ -20,6 +20,7 @@ Every TEST also rejects a pair whose goal s_t already achieves (0 steps).
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import Any, Callable, ClassVar, Dict, Optional, Tuple, Union
 
 import jax
@@ -66,6 +67,8 @@ class MethodFlags:
             bad("hid", "must be set when rl is 'none' (nothing would learn)")
         if not 0.0 <= self.her_prob <= 1.0:
             bad("her_prob", "must be in [0, 1]")
+        if not 0.0 < self.test_fraction <= 1.0:
+            bad("test_fraction", "must be in (0, 1] (the share of each k's pairs the Interaction TEST rolls)")
         if self.rl == "none" and self.her_prob > 0:
             bad("her_prob", f"needs {her_needs}")
 
@@ -130,26 +133,58 @@ def candidate_obs(env: GoalEnv, cands: Candidates) -> Dict[str, jax.Array]:
 
 
 # --------------------------------------------------------------------------- TESTs
-def interaction_test(env: GoalEnv, greedy: Policy, params: Any, key: jax.Array, cands: Candidates, k_max: int) -> jax.Array:
+def _test_budget(rows: int, fraction: float) -> int:
+    if not 0.0 < fraction <= 1.0:
+        raise ValueError(f"Interaction TEST: fraction must be in (0, 1], got {fraction!r}")
+    return max(1, min(rows, math.ceil(fraction * rows)))
+
+
+def interaction_test(env: GoalEnv, greedy: Policy, params: Any, key: jax.Array, cands: Candidates, k_max: int,
+                     fraction: float = 1.0) -> jax.Array:
     """Keep (s_t, g') as k-step if the greedy policy from s_t does not reach g' in < k steps.
 
-    ``cands`` in :func:`make_candidates`' layout (k varies fastest).  Each horizon k is rolled
-    only its own k - 1 steps, one batch per k: K(K-1)/2 policy and env steps per (episode, t)
-    instead of K(K-1) when every candidate rolls K - 1, half the cost, since on Fetch the TEST
-    is most of an iteration.  The price is K - 1 traced rollouts instead of one (compile time).
+    ``cands`` in :func:`make_candidates`' layout (k varies fastest).  A 1-step pair needs no
+    rollout (it passes unless trivial).  The k >= 2 pairs of every horizon roll together in
+    one rollout of k_max - 1 steps: a pair's answer depends only on its first k - 1 steps
+    (the first success step is monotone), and one traced env rollout, whatever k_max, keeps
+    compile time down (on Fetch each traced MJX rollout is about a minute of GPU compile).
+
+    ``fraction`` < 1 rolls at most ``ceil(fraction * E * T)`` pairs per horizon: those that
+    can pass (valid and not trivial) first, at random among them, so the answer is exact
+    while they fit; beyond that the untested pairs are rejected
+    (:func:`untested_pairs` counts them).  On Fetch most pairs are trivial (the object did
+    not move), so a small fraction cuts the TEST's env steps several fold.
     """
     n = cands.k.shape[0]
     if n % k_max:
         raise ValueError(f"interaction_test: {n} candidates do not split into rows of k_max={k_max} "
                          "(pass make_candidates' output)")
-    by_k = lambda x: x.reshape((n // k_max, k_max) + x.shape[1:])
-    sim, goal = jax.tree.map(by_k, cands.sim), by_k(cands.goal)
-    passed = []
-    for j, key_j in enumerate(jax.random.split(key, k_max)):  # column j holds k = j + 1
-        states = jax.vmap(env.restore)(jax.tree.map(lambda x: x[:, j], sim), goal[:, j])
-        first = first_success_step(env, greedy, params, key_j, states, j)  # j + 1 when never reached
-        passed.append(first > j)
-    return jnp.stack(passed, axis=1).reshape(n)
+    rows = n // k_max
+    budget = _test_budget(rows, fraction)
+    by_k = lambda x: x.reshape((rows, k_max) + x.shape[1:])
+    one_step = ~by_k(cands.trivial)[:, :1]  # (rows, 1)
+    if k_max == 1:
+        return one_step.reshape(n)
+    need = by_k(cands.valid & ~cands.trivial)[:, 1:].T  # (K-1, rows)
+    k_pick, k_roll = jax.random.split(key)
+    if budget == rows:
+        pick = jnp.broadcast_to(jnp.arange(rows), need.shape)
+    else:  # the pairs that can pass first, in random order
+        _, pick = jax.lax.top_k(need + 0.5 * jax.random.uniform(k_pick, need.shape), budget)  # (K-1, budget)
+    column = jnp.arange(1, k_max)[:, None]  # column j holds k = j + 1
+    gather = lambda x: by_k(x)[pick, column].reshape((-1,) + x.shape[1:])
+    states = jax.vmap(env.restore)(jax.tree.map(gather, cands.sim), gather(cands.goal))
+    first = first_success_step(env, greedy, params, k_roll, states, k_max - 1)  # k_max when never reached
+    ok = (first >= jnp.broadcast_to(column + 1, pick.shape).reshape(-1)).reshape(pick.shape)
+    longer = jnp.zeros(need.shape, bool).at[jnp.broadcast_to(column - 1, pick.shape), pick].set(ok)
+    return jnp.concatenate([one_step, longer.T], axis=1).reshape(n)
+
+
+def untested_pairs(cands: Candidates, k_max: int, fraction: float) -> jax.Array:
+    """How many pairs that could pass the Interaction TEST it left untested (over its budget)."""
+    rows = cands.k.shape[0] // k_max
+    need = (cands.valid & ~cands.trivial).reshape(rows, k_max)[:, 1:]
+    return jnp.sum(jnp.maximum(jnp.sum(need, axis=0) - _test_budget(rows, fraction), 0)).astype(jnp.float32)
 
 
 def ground_truth_test(env: GoalEnv, cands: Candidates) -> jax.Array:

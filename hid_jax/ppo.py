@@ -107,6 +107,7 @@ class PPOConfig(MethodFlags):
     her_strategy: str = "future"  # or "final"
     hid: str = "none"
     test: str = "interaction"
+    test_fraction: float = 1.0  # Interaction TEST: share of each k's pairs rolled (hid.interaction_test)
     k_max: int = 1
     combine: str = "joint"
     hid_weight: float = 1.0  # joint: scales the HID step; average: weight w of the HID action
@@ -346,12 +347,16 @@ def make_train(env: GoalEnv, config: PPOConfig, eval_key: Optional[jax.Array] = 
     def relabel_and_test(runner: Runner, episodes, key):
         cands = hidlib.make_candidates(env, episodes, c.k_max, runner.schedule.k)
         if c.test == "interaction":
-            passed = hidlib.interaction_test(env, hid_policy, bundle_of(runner), key, cands, c.k_max)
+            passed = hidlib.interaction_test(env, hid_policy, bundle_of(runner), key, cands, c.k_max,
+                                             c.test_fraction)
         elif c.test == "ground_truth":
             passed = hidlib.ground_truth_test(env, cands)
         else:
             passed = hidlib.one_step_test(cands)
-        return hidlib.store_accepted(env, runner.hid_buffer, cands, passed, c.k_max, slot_per_k=pchid)
+        buf, metrics = hidlib.store_accepted(env, runner.hid_buffer, cands, passed, c.k_max, slot_per_k=pchid)
+        if c.test == "interaction":
+            metrics["test_untested"] = hidlib.untested_pairs(cands, c.k_max, c.test_fraction)
+        return buf, metrics
 
     # ---------------------------------------------------------------- the PPO batch
     def ppo_batch(runner: Runner, episodes, key) -> Dict[str, jax.Array]:

@@ -19,7 +19,13 @@ fi
 if ls .gl/*.deb >/dev/null 2>&1 && [ ! -e /tmp/.gl_unpacked ]; then  # EGL/Vulkan loaders for offscreen rendering
   for f in .gl/*.deb; do dpkg -x "$f" /; done; ldconfig; touch /tmp/.gl_unpacked
 fi
-lim() { local s=$1; shift; echo "=== [$s s] $*"; timeout "$s" "$@" 2>&1 | grep -v -i warning | tail -60; }
+# A part gets SIGTERM at its limit (experiments then save a checkpoint after the current chunk) and
+# SIGKILL 20 s later: a TERM during a long compile or chunk must not run into the call's own limit,
+# which would lose the tarball.  Every line also goes to $OUT/bench.log, which comes back even then.
+lim() {
+  local s=$1; shift; echo "=== [$s s] $*" | tee -a "$out/bench.log"
+  timeout -k 20 "$s" "$@" 2>&1 | grep --line-buffered -v -i warning | tee -a "$out/bench.log" | tail -60
+}
 # Parallel jobs: each "name|env-assignments|module args" line runs at once (the XLA compiles
 # overlap on the CPU cores); GPU timings are serialised through benchmarks.gpu_lock.
 par() {
@@ -27,7 +33,7 @@ par() {
   jobs=$(cat); export GPU_LOCK_WAIT_FOR=$(grep -c . <<< "$jobs")  # timings wait for every compile
   while IFS='|' read -r name vars cmd; do
     [ -z "$name" ] && continue
-    ( env $vars XLA_PYTHON_CLIENT_PREALLOCATE=false timeout "$limit" python3 -m $cmd --gpu-lock "$dir/gpu.lock" \
+    ( env $vars XLA_PYTHON_CLIENT_PREALLOCATE=false timeout -k 20 "$limit" python3 -m $cmd --gpu-lock "$dir/gpu.lock" \
         --out "$dir/$name.json" > "$dir/$name.log" 2>&1; echo "rc=$?" >> "$dir/$name.log" ) &
   done <<< "$jobs"
   wait
@@ -91,7 +97,7 @@ JOBS
       # FETCH_OPTS: experiment options, e.g. "--num-envs 512 --steps 5120000 ...".
       opts="${FETCH_OPTS:---num-envs 256 --steps 1280000 --eval-every 10 --updates-per-iteration 200 --batch-size 4096}"
       if [ "$part" = fetch_train ]; then
-        lim "${FETCH_LIMIT:-570}" python3 -m experiments.fetch_push --preset paper --methods PEHID --seeds 1 $opts \
+        lim "${FETCH_LIMIT:-540}" python3 -m experiments.fetch_push --preset paper --methods PEHID --seeds 1 $opts \
           --checkpoint-every 1000 --overwrite true --out /tmp/fetch_push
         tar czf "$out/fetch_push.tgz" --exclude=checkpoints -C /tmp fetch_push
       else

@@ -192,6 +192,23 @@ def test_seeds_are_independent_and_reproducible(point):
     assert not np.array_equal(ret[0], ret[1])
 
 
+@pytest.mark.parametrize("every, polyak, synced", [(4, 0.0, True), (3, 0.0, False), (1000, 0.5, None)])
+def test_targets_follow_every_n_gradient_steps(point, every, polyak, synced):
+    """The targets move once per ``target_update_every`` gradient steps: with polyak 0 they equal the
+    online nets right after an update (step 4 of 4), not one step later (3 of 4); never, they stay at init."""
+    config = ContinuousConfig(**{**BASE, "num_iterations": 1, "eval_every": 1, "updates_per_iteration": 4},
+                              her_prob=0.8, polyak=polyak, target_update_every=every)
+    trainer = make_train(point, config)
+    start = trainer.init(jax.random.key(0))
+    runner, _ = trainer.chunk(start)
+    if synced is None:
+        chex.assert_trees_all_equal(runner.actor_target, start.actor)
+        chex.assert_trees_all_equal(runner.critic_target, start.critic)
+        return
+    same = jax.tree.leaves(jax.tree.map(lambda t, p: bool(jnp.array_equal(t, p)), runner.critic_target, runner.critic))
+    assert all(same) if synced else not any(same)
+
+
 def test_chunk_does_not_retrace(point):
     config = ContinuousConfig(**{**BASE, "num_iterations": 6, "eval_every": 2, "updates_per_iteration": 2},
                               her_prob=0.8, hid="pchid", k_max=2, test="interaction", combine="joint")
@@ -212,6 +229,7 @@ def test_chunk_does_not_retrace(point):
     (dict(polyak=1.0), "polyak"), (dict(gamma=1.0), "gamma"), (dict(random_eps=1.5), "random_eps"),
     (dict(hid="pehid", combine="average", hid_weight=2.0), "hid_weight"), (dict(noise_eps=-0.1), "noise_eps"),
     (dict(batch_size=0), "batch_size"), (dict(hidden=()), "hidden"), (dict(actor_lr=0.0), "actor_lr"),
+    (dict(target_update_every=0), "target_update_every"), (dict(hid="pehid", test_fraction=0.0), "test_fraction"),
 ])
 def test_bad_config_names_the_field(point, bad, field):
     with pytest.raises(ValueError, match=field):

@@ -143,8 +143,8 @@ def hashed_policy(params, obs, key):
 
 
 @pytest.mark.parametrize("policy_name", ["oracle", "hashed"])
-def test_interaction_per_k_rollouts_equal_the_plain_test(grid, policy_name):
-    """Rolling each k only k - 1 steps gives the plain TEST's answer on every row, valid or not."""
+def test_interaction_one_rollout_for_every_k_equals_the_plain_test(grid, policy_name):
+    """The k >= 2 pairs rolled together (1-step pairs not rolled) give the plain TEST's answer on every row."""
     k_max = 5
     policy = oracle_policy(grid) if policy_name == "oracle" else hashed_policy
     starts = jax.vmap(grid.reset)(jax.random.split(jax.random.key(4), 48))
@@ -159,6 +159,34 @@ def test_interaction_per_k_rollouts_equal_the_plain_test(grid, policy_name):
     assert usable.sum() > 100
     if policy_name == "hashed":  # the oracle shortcuts random walks; this one keeps and rejects k >= 2 pairs
         assert by_k[:, 1:][usable[:, 1:]].sum() > 20 and (~by_k[:, 1:][usable[:, 1:]]).sum() > 20
+
+
+def test_interaction_budget_tests_the_pairs_that_can_pass_first(grid):
+    """With ``fraction`` < 1 each k rolls at most ceil(fraction * rows) pairs, usable ones first: exact while
+    they fit; beyond, a subset of the plain TEST's accepted pairs, the rest counted by untested_pairs."""
+    k_max = 4
+    starts = jax.vmap(grid.reset)(jax.random.split(jax.random.key(7), 32))
+    random_policy = lambda params, obs, k: jax.random.randint(k, obs["position"].shape[:1], 0, 8)
+    eps = rollout_from(grid, random_policy, None, jax.random.key(8), starts, 12)
+    cands = hidlib.make_candidates(grid, eps, k_max, jnp.int32(k_max))
+    usable = np.asarray(cands.valid & ~cands.trivial)
+    plain = np.asarray(interaction_reference(grid, hashed_policy, cands, k_max)) & usable
+    rows = usable.size // k_max
+    need = usable.reshape(rows, k_max)[:, 1:].sum(axis=0)  # per k >= 2
+    assert need.min() > 20
+    fits = need.max() / rows  # budget == the most usable pairs of any k: every one is tested
+    got = np.asarray(hidlib.interaction_test(grid, hashed_policy, None, jax.random.key(9), cands, k_max, fits)) & usable
+    np.testing.assert_array_equal(got, plain)
+    assert float(hidlib.untested_pairs(cands, k_max, fits)) == 0.0
+    small = 10 / rows
+    got = np.asarray(hidlib.interaction_test(grid, hashed_policy, None, jax.random.key(9), cands, k_max, small))
+    got = got & usable
+    assert not (got & ~plain).any()  # never accepts what the full TEST rejects
+    np.testing.assert_array_equal(got.reshape(rows, k_max)[:, 0], plain.reshape(rows, k_max)[:, 0])  # k = 1: no rollout
+    assert (got.reshape(rows, k_max)[:, 1:].sum(axis=0) <= 10).all()
+    assert float(hidlib.untested_pairs(cands, k_max, small)) == float(np.maximum(need - 10, 0).sum())
+    with pytest.raises(ValueError, match="fraction"):
+        hidlib.interaction_test(grid, hashed_policy, None, jax.random.key(9), cands, k_max, 0.0)
 
 
 def test_interaction_rejects_candidates_not_in_rows_of_k_max(grid):
