@@ -2,7 +2,11 @@
 
 Every ``reset`` draws a new map: a border wall plus ``max_obstacles`` random
 rectangles with sides 1..``max_obstacle_side``, dropping any rectangle that would
-cover the goal (the VIN generator's rule, so "up to" that many remain).  The start
+cover the goal (the VIN generator's rule, so "up to" that many remain).  As in the
+VIN generator, a rectangle's top-left cell is uniform over rows and columns
+1..size-1, so some rectangles fall partly or wholly on the border: about 37% of the
+interior cells of a 16x16 map are obstacles (42% when they started at 1..size-2,
+before 2026-12-16).  The start
 is drawn uniformly among free cells that can reach the goal and differ from it; a
 map whose goal is walled in is redrawn.  Eight actions move to the 8 neighbours
 (N, S, E, W, NE, NW, SE, SW); a move into an obstacle is not executed.  Reward is
@@ -136,7 +140,7 @@ class GridWorld(GoalEnv):
         s, m = c.size, c.max_obstacles
         k_goal, k_pos, k_side, k_start = jax.random.split(key, 4)
         goal = jax.random.randint(k_goal, (2,), 1, s - 1)
-        top_left = jax.random.randint(k_pos, (m, 2), 1, s - 1)
+        top_left = jax.random.randint(k_pos, (m, 2), 1, s)  # VIN: 1..size-1, the border row / column included
         sides = jax.random.randint(k_side, (m, 2), 1, c.max_obstacle_side + 1)
         idx = jnp.arange(s)
         in_rows = (idx[None, :] >= top_left[:, :1]) & (idx[None, :] < top_left[:, :1] + sides[:, :1])

@@ -95,7 +95,7 @@ JOBS
       # FetchPush PEHID (+DDPG+HER, joint): fetch_train runs it to the end (time to 0.9 in its
       # summary); fetch_parts times one chunk and its parts, one process per variant.
       # FETCH_OPTS: experiment options, e.g. "--num-envs 512 --steps 5120000 ...".
-      opts="${FETCH_OPTS:---num-envs 256 --steps 1280000 --eval-every 10 --updates-per-iteration 200 --batch-size 4096}"
+      opts="${FETCH_OPTS:---num-envs 256 --steps 1280000 --eval-every 10 --updates-per-iteration 200 --batch-size 4096 --test-fraction 0.25}"
       if [ "$part" = fetch_train ]; then
         lim "${FETCH_LIMIT:-540}" python3 -m experiments.fetch_push --preset paper --methods PEHID --seeds 1 $opts \
           --checkpoint-every 1000 --overwrite true --out /tmp/fetch_push

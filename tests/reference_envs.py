@@ -97,6 +97,27 @@ class NumpyBitFlip:
 # ----------------------------------------------------------------------------
 # GridWorld
 # ----------------------------------------------------------------------------
+def vin_map_reference(rng: np.random.Generator, size: int, max_obstacles: int = 50, max_side: int = 2):
+    """One map by the VIN generator's rule, in plain NumPy: a goal uniform over the grid,
+    redrawn while on the border; ``max_obstacles`` rectangles, each with a top-left cell
+    uniform over 1..size-1 and sides uniform over 1..max_side, kept unless it covers the
+    goal; then the border.  Returns ``(obstacles, goal)``; walled-in goals are not redrawn."""
+    while True:
+        goal = tuple(int(v) for v in rng.integers(0, size, 2))
+        if 0 < goal[0] < size - 1 and 0 < goal[1] < size - 1:
+            break
+    obstacles = np.zeros((size, size), bool)
+    for _ in range(max_obstacles):
+        r, c = rng.integers(1, size, 2)
+        h, w = rng.integers(1, max_side + 1, 2)
+        trial = obstacles.copy()
+        trial[r:r + h, c:c + w] = True
+        if not trial[goal]:
+            obstacles = trial
+    obstacles[0, :] = obstacles[-1, :] = obstacles[:, 0] = obstacles[:, -1] = True
+    return obstacles, goal
+
+
 def bfs_reference(obstacles: np.ndarray, target) -> np.ndarray:
     """Shortest 8-neighbour path lengths from every cell to ``target`` on one map.
 

@@ -16,7 +16,7 @@ from hypothesis import given, settings, strategies as st
 import envs
 from envs.core import auto_reset_step
 from envs.gridworld import UNREACHABLE, bfs_distances
-from tests.reference_envs import NumpyGridWorld, bfs_batch, bfs_reference
+from tests.reference_envs import NumpyGridWorld, bfs_batch, bfs_reference, vin_map_reference
 
 FAST = settings(max_examples=8, deadline=None, derandomize=True)
 SIZES = [8, 16, 28]
@@ -89,6 +89,28 @@ def test_bfs_matches_deque_reference_on_random_masks(seed, size, density):
 
 
 # --- map generation --------------------------------------------------------
+def test_map_statistics_match_the_vin_rule():
+    """Obstacle share of the interior and the start's optimal distance agree with an
+    independent NumPy generator of the VIN rule (1,024 maps each, 16x16)."""
+    env, reset, _, _ = _env(16)
+    s = jax.tree.map(lambda *x: jnp.concatenate(x), *[reset(_keys(77 + j, B)) for j in range(16)])
+    ours = np.asarray(s.sim.obstacles)[:, 1:-1, 1:-1].mean(axis=(1, 2))
+    dist = np.asarray(jax.vmap(env.optimal_steps)(s))
+    rng = np.random.default_rng(0)
+    ref_share, ref_dist = [], []
+    while len(ref_share) < len(ours):
+        obstacles, goal = vin_map_reference(rng, 16)
+        d = bfs_reference(obstacles, goal)
+        starts = np.argwhere(d > 0)  # -1: unreachable
+        if len(starts):  # the env redraws walled-in goals, as here
+            ref_share.append(obstacles[1:-1, 1:-1].mean())
+            ref_dist.append(d[tuple(starts[rng.integers(len(starts))])])
+    # standard errors over 1,024 maps: ~0.003 (share) and ~0.15 (distance)
+    assert abs(ours.mean() - np.mean(ref_share)) < 0.012, (ours.mean(), np.mean(ref_share))
+    assert abs(dist.mean() - np.mean(ref_dist)) < 0.6, (dist.mean(), np.mean(ref_dist))
+    assert 0.34 < ours.mean() < 0.40  # and not the denser maps of the 1..size-2 placement (~0.42)
+
+
 @pytest.mark.parametrize("size", SIZES)
 def test_generated_maps_are_valid(size):
     env, reset, _, _ = _env(size)
