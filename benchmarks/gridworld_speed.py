@@ -96,7 +96,7 @@ def main():
                          for group in a.variants.split("|") if group]
     exp = GridWorldExperiment(eval_every=a.iterations)
     ev = env.evaluation_set(a.eval_maps)
-    budget = 2 * jax.vmap(env.optimal_steps)(ev)
+    budget = jax.vmap(env.evaluation_budget)(ev)
     for name in a.methods.replace("_", " ").split(","):
         for conv in a.convs.split(","):
             for overrides in variants:

@@ -20,8 +20,9 @@ cell (the paper's identity-mapping case).  The observation is the map as a
 moves the goal channel too.
 
 ``bfs_distances`` gives exact shortest-path lengths on the 8-neighbour graph,
-jitted; it serves the ground-truth TEST and the VIN success metric (reach the
-goal within twice the optimal length).
+jitted; it serves the ground-truth TEST and the VIN success metric
+(``evaluation_budget``: VIN's test rollout holds twice as many states as the
+optimal path, so an optimal path of n moves allows 2n + 1).
 """
 
 from __future__ import annotations
@@ -227,6 +228,15 @@ class GridWorld(GoalEnv):
     def optimal_steps(self, state: State) -> jax.Array:
         """Shortest number of steps from the agent's cell to its goal."""
         return self.distance_map(state)[state.sim.position[0], state.sim.position[1]]
+
+    def evaluation_budget(self, state: State) -> jax.Array:
+        """Moves VIN's success metric allows from ``state``: its test rollout has room for twice
+        the optimal path's states (start and goal included), so n optimal moves allow 2n + 1.
+
+        VIN counts the states of a Dijkstra path with diagonal moves weighing sqrt(2), which
+        can have more states than the fewest-moves path used here: this budget is never larger.
+        """
+        return 2 * (self.optimal_steps(state) + 1) - 1
 
     def evaluation_set(self, n: int = 1000, seed: int = EVAL_SEED) -> State:
         """A fixed batch of ``n`` maps (States with a leading axis) from a seed no training key uses."""

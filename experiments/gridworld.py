@@ -5,7 +5,8 @@
 
 Each method trains for ``episodes`` episodes (one new map each) and is evaluated
 every ``eval_every`` episodes on a fixed set of unseen maps: success = the greedy
-policy reaches the goal within twice the optimal path length (VIN's metric).
+policy reaches the goal within VIN's budget, 2n + 1 moves for an optimal path of n
+(``GridWorld.evaluation_budget``: VIN's test rollout holds twice the optimal path's states).
 """
 
 from __future__ import annotations
@@ -132,7 +133,7 @@ def main(argv=None) -> dict:
     names = common.select_methods(exp.methods, METHODS, {k: FIGURES[v]["methods"] for k, v in FIGURE_KEYS.items()})
     env = envs.make("GridWorld", size=exp.size)
     eval_states = env.evaluation_set(exp.eval_maps)
-    budget = 2 * jax.vmap(env.optimal_steps)(eval_states)
+    budget = jax.vmap(env.evaluation_budget)(eval_states)
     start = time.time()
     configs = {name: method_config(name, exp) for name in names}
     with runs.exit_codes(run_dir), training.stop_on_signals():

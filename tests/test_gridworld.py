@@ -15,7 +15,7 @@ from hypothesis import given, settings, strategies as st
 
 import envs
 from envs.core import auto_reset_step
-from envs.gridworld import UNREACHABLE, bfs_distances
+from envs.gridworld import UNREACHABLE, GridWorldSim, bfs_distances
 from tests.reference_envs import NumpyGridWorld, bfs_batch, bfs_reference, vin_map_reference
 
 FAST = settings(max_examples=8, deadline=None, derandomize=True)
@@ -71,6 +71,19 @@ def test_bfs_matches_deque_reference_on_generated_maps(size):
         dmap, opt = helpers(s)
         np.testing.assert_array_equal(np.asarray(dmap), got)
         np.testing.assert_array_equal(np.asarray(opt), got[np.arange(B), pos[:, 0], pos[:, 1]])
+
+
+def test_evaluation_budget_is_vins_rollout_length():
+    """VIN's test rollout holds 2 x the optimal path's states: from (1, 1) to (1, 4) in an open
+    8x8 room the path is 4 states (3 moves), so the rollout has 8 states, 7 moves."""
+    env = envs.make("GridWorld", size=8)
+    idx = np.arange(8)
+    border = (idx[:, None] % 7 == 0) | (idx[None, :] % 7 == 0)
+    room = lambda pos, goal: env.restore(GridWorldSim(obstacles=jnp.asarray(border), position=jnp.array(pos, jnp.int32),
+                                                      goal=jnp.array(goal, jnp.int32)))
+    assert int(env.optimal_steps(room((1, 1), (1, 4)))) == 3
+    assert int(env.evaluation_budget(room((1, 1), (1, 4)))) == 7
+    assert int(env.evaluation_budget(room((1, 1), (6, 6)))) == 11  # 5 diagonal moves
 
 
 @FAST
