@@ -134,6 +134,11 @@ class GoalEnv:
 
     config: EnvConfig
     terminate_on_success: bool = True
+    # True where ``obs["observation"]`` does not depend on the goal (the goal enters only as
+    # ``desired_goal``, and the dict has no other keys) and recomputing it from a sim is costly
+    # (MJX kinematics on Fetch): episodes then carry each state's observation, and the replay
+    # relabels by swapping ``desired_goal`` instead of re-observing stored sims.
+    stores_observations: bool = False
 
     # --- to implement -----------------------------------------------------
     @property

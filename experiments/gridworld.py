@@ -90,12 +90,16 @@ class GridWorldExperiment(common.ExperimentConfig):
     eval_maps: int = field(1000, "fixed unseen evaluation maps")
     updates_per_episode: int = field(50, "gradient steps per collected episode (RL and HID each)")
     hid_epsilon: float = field(0.1, "epsilon of the behaviour policy when PCHID acts alone")
+    hid_batch_size: int = field(32, "HID batch per gradient step (the authors give none for GridWorld; DQN's 32)")
+    hid_lr: float = field(3e-4, "HID learning rate (Adam, separate from DQN's; the authors: 3e-4)")
 
     def validate(self) -> None:
         super().validate()
-        for name in ("episodes", "eval_every", "eval_maps", "updates_per_episode", "envs_per_iteration"):
+        for name in ("episodes", "eval_every", "eval_maps", "updates_per_episode", "envs_per_iteration", "hid_batch_size"):
             if getattr(self, name) < 1:
                 raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
+        if not self.hid_lr > 0:
+            raise ValueError(f"--hid-lr must be > 0, got {self.hid_lr}")
         if self.episodes % (self.eval_every) or self.eval_every % self.envs_per_iteration:
             raise ValueError(f"--episodes ({self.episodes}) must be a multiple of --eval-every ({self.eval_every}), "
                              f"itself a multiple of --envs-per-iteration ({self.envs_per_iteration})")
@@ -120,7 +124,7 @@ def method_config(name: str, exp: GridWorldExperiment) -> DiscreteConfig:
         eval_every=exp.eval_every // exp.envs_per_iteration,
         updates_per_iteration=exp.updates_per_episode * exp.envs_per_iteration,
         gamma=0.9, lr=1e-3, batch_size=32, target_update_every=100, replay_transitions=30_000,
-        hid_lr=3e-4, hid_batch_size=32, hid_buffer_size=50_000,
+        hid_lr=exp.hid_lr, hid_batch_size=exp.hid_batch_size, hid_buffer_size=50_000,
         **overrides,
     )
 
@@ -143,14 +147,15 @@ def main(argv=None) -> dict:
     figures = FIGURES if exp.size == 16 else {t: {k: v for k, v in f.items() if k != "reference"} for t, f in FIGURES.items()}
     summary = common.write_outputs(run_dir, "gridworld", exp, results, time.time() - start, figures)
     if runs.is_primary():
-        print_table(summary)
+        print_table(summary, with_paper=exp.size == 16)
     runs.say(f"results in {run_dir}")
     return summary
 
 
-def print_table(summary: dict) -> None:
+def print_table(summary: dict, with_paper: bool = True) -> None:
+    """The results table; ``with_paper`` adds the paper's 16x16 values ("-" for other sizes)."""
     refs = {m: v for fig in FIGURES.values() if fig["metric"] == "eval_success"  # not Fig 3c's accuracy
-            for m, v in fig.get("reference", {}).items()}
+            for m, v in fig.get("reference", {}).items()} if with_paper else {}
     print(f"{'method':28s} {'success':>16s} {'paper':>6s} {'TEST acc':>8s} {'K':>4s} {'wall s':>7s}")
     for name, r in summary["methods"].items():
         acc = f"{r['test_accuracy']:.3f}" if "test_accuracy" in r else "-"

@@ -354,9 +354,8 @@ def make_train(env: GoalEnv, config: ContinuousConfig, eval_key: Optional[jax.Ar
         """Observation stats from every real state; goal stats from the desired goals and every
         real achieved goal (the goals HER relabels to)."""
         state_mask = jnp.arange(t_len + 1)[None, :] <= episodes.length[:, None]  # states 0..L
-        obs = jax.vmap(jax.vmap(env.observe))(episodes.sim)
         flat = lambda x: x.reshape(x.shape[0] * x.shape[1], -1)
-        obs_norm = normalizer_update(runner.obs_norm, flat(obs["observation"]), state_mask.reshape(-1))
+        obs_norm = normalizer_update(runner.obs_norm, flat(episodes.observations(env)), state_mask.reshape(-1))
         goals = jnp.concatenate([flat(episodes.achieved), rows(episodes.goal)])
         mask = jnp.concatenate([state_mask.reshape(-1), jnp.ones(episodes.goal.shape[:1], bool)])
         return runner.replace(obs_norm=obs_norm, goal_norm=normalizer_update(runner.goal_norm, goals, mask))

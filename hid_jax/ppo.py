@@ -337,9 +337,8 @@ def make_train(env: GoalEnv, config: PPOConfig, eval_key: Optional[jax.Array] = 
         """Observation stats from every real state; goal stats from the desired goals and every
         real achieved goal (the goals HER and HID relabel to)."""
         state_mask = (jnp.arange(t_len + 1)[None, :] <= episodes.length[:, None]).reshape(-1)
-        obs = jax.vmap(jax.vmap(env.observe))(episodes.sim)
         flat = lambda x: x.reshape(x.shape[0] * x.shape[1], -1)
-        obs_norm = normalizer_update(runner.obs_norm, flat(obs["observation"]), state_mask)
+        obs_norm = normalizer_update(runner.obs_norm, flat(episodes.observations(env)), state_mask)
         goals = jnp.concatenate([flat(episodes.achieved), rows(episodes.goal)])
         mask = jnp.concatenate([state_mask, jnp.ones(episodes.goal.shape[:1], bool)])
         return runner.replace(obs_norm=obs_norm, goal_norm=normalizer_update(runner.goal_norm, goals, mask))
@@ -371,7 +370,7 @@ def make_train(env: GoalEnv, config: PPOConfig, eval_key: Optional[jax.Array] = 
             j = length
         relabel = jax.random.uniform(k_coin, (e,)) < c.her_prob
         goal = jnp.where(relabel[:, None], episodes.achieved[jnp.arange(e), jnp.minimum(j, length)], episodes.goal)
-        obs = jax.vmap(jax.vmap(env.observe, in_axes=(0, None)))(episodes.sim, goal)  # (E, T+1, ...)
+        obs = episodes.observed(env, goal)  # (E, T+1, ...)
         flat_obs = jax.tree.map(lambda x: x.reshape((e * (t_len + 1),) + x.shape[2:]), obs)
         x = features(runner.obs_norm, runner.goal_norm, flat_obs)  # (E*(T+1), D)
         # rewards / success of transition t -> t+1 for the goal of each episode

@@ -7,7 +7,10 @@
   each insertion masked; PCHID uses one slot per k (B_1..B_K), PEHID one slot.
 
 Both store env ``sim`` pytrees rather than observations, and rebuild the
-observation for whatever goal is needed with ``env.observe``.  Written by hand
+observation for whatever goal is needed with ``env.observe``, except where the env
+``stores_observations`` (goal-free observations that are costly to recompute, as on
+Fetch): the episode replay then keeps each state's observation instead of its sim and
+relabels by setting ``desired_goal``, so a gradient step re-observes nothing.  Written by hand
 rather than with flashbax: the masked, per-slot insertion and the episode-level
 HER sampling are a few lines here and would need wrappers around its buffers.
 """
@@ -34,9 +37,14 @@ class EpisodeReplay:
     size: jax.Array  # filled episodes
 
 
+def _stored(episodes: Episodes) -> Episodes:
+    """What the replay keeps of ``episodes``: the sims are dropped where observations are stored."""
+    return episodes if episodes.observation is None else episodes.replace(sim=None)
+
+
 def episode_replay_init(example: Episodes, capacity: int) -> EpisodeReplay:
     """An empty buffer of ``capacity`` episodes shaped like one row of ``example``."""
-    data = jax.tree.map(lambda x: jnp.zeros((capacity,) + x.shape[1:], x.dtype), example)
+    data = jax.tree.map(lambda x: jnp.zeros((capacity,) + x.shape[1:], x.dtype), _stored(example))
     return EpisodeReplay(data=data, insert=jnp.zeros((), jnp.int32), size=jnp.zeros((), jnp.int32))
 
 
@@ -46,7 +54,7 @@ def episode_replay_add(buf: EpisodeReplay, episodes: Episodes) -> EpisodeReplay:
     if n > capacity:
         raise ValueError(f"adding {n} episodes to a replay of capacity {capacity}")
     idx = (buf.insert + jnp.arange(n)) % capacity
-    data = jax.tree.map(lambda d, x: d.at[idx].set(x), buf.data, episodes)
+    data = jax.tree.map(lambda d, x: d.at[idx].set(x), buf.data, _stored(episodes))
     return EpisodeReplay(data=data, insert=(buf.insert + n) % capacity, size=jnp.minimum(buf.size + n, capacity))
 
 
@@ -83,17 +91,21 @@ def episode_replay_sample(buf: EpisodeReplay, env: GoalEnv, key: jax.Array, batc
     relabel = jax.random.uniform(k_her, (batch,)) < her_prob
     achieved = buf.data.achieved
     goal = jnp.where(relabel[:, None], achieved[ep, future], buf.data.goal[ep])
-    sim_t = jax.tree.map(lambda x: x[ep, t], buf.data.sim)
-    sim_tp1 = jax.tree.map(lambda x: x[ep, t + 1], buf.data.sim)
     next_achieved = achieved[ep, t + 1]
     reward = env.compute_reward(next_achieved, goal)
     success = env.is_success(next_achieved, goal)
     terminal = success if env.terminate_on_success else jnp.zeros_like(success)
+    def observe(step):
+        if buf.data.observation is not None:  # stored, goal-free: relabel by swapping desired_goal
+            return {"observation": buf.data.observation[ep, step], "achieved_goal": achieved[ep, step],
+                    "desired_goal": goal.astype(achieved.dtype)}
+        return jax.vmap(env.observe)(jax.tree.map(lambda x: x[ep, step], buf.data.sim), goal)
+
     out = Transitions(
-        obs=jax.vmap(env.observe)(sim_t, goal),
+        obs=observe(t),
         action=buf.data.action[ep, t],
         reward=reward.astype(jnp.float32),
-        next_obs=jax.vmap(env.observe)(sim_tp1, goal),
+        next_obs=observe(t + 1),
         terminal=terminal,
         goal=goal,
     )

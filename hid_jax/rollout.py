@@ -8,7 +8,7 @@ hindsight relabelling a matter of indexing (``t + k <= length``).
 
 from __future__ import annotations
 
-from typing import Any, Callable, Tuple
+from typing import Any, Callable, Dict, Optional, Tuple
 
 import jax
 import jax.numpy as jnp
@@ -32,6 +32,8 @@ class Episodes:
     reward:   (E, T)       reward of transition t -> t+1
     length:   (E,)         number of real steps L: states 0..L and actions 0..L-1 are valid
     success:  (E,)         1.0 if the episode reached its goal
+    observation: (E, T+1, ...) ``obs["observation"]`` of every state where the env
+              ``stores_observations`` (goal-free and costly to recompute), else None
     """
 
     sim: Any
@@ -41,6 +43,7 @@ class Episodes:
     reward: jax.Array
     length: jax.Array
     success: jax.Array
+    observation: Optional[jax.Array] = None
 
     @property
     def num_steps(self) -> int:
@@ -49,6 +52,18 @@ class Episodes:
     def valid_steps(self) -> jax.Array:
         """(E, T) mask of real transitions."""
         return jnp.arange(self.num_steps)[None, :] < self.length[:, None]
+
+    def observed(self, env: GoalEnv, goal: jax.Array) -> Dict[str, jax.Array]:
+        """(E, T+1, ...) observation dicts of every state, relabelled to each episode's ``goal``
+        (E, G): from the stored observations where there are some, else re-observed."""
+        if self.observation is None:
+            return jax.vmap(jax.vmap(env.observe, in_axes=(0, None)))(self.sim, goal)
+        goal = jnp.broadcast_to(goal[:, None].astype(self.achieved.dtype), self.achieved.shape)
+        return {"observation": self.observation, "achieved_goal": self.achieved, "desired_goal": goal}
+
+    def observations(self, env: GoalEnv) -> jax.Array:
+        """(E, T+1, ...) ``obs["observation"]`` of every state."""
+        return self.observed(env, self.goal)["observation"]
 
     def returns(self) -> jax.Array:
         """(E,) undiscounted return of each episode over its real steps."""
@@ -66,20 +81,24 @@ def collect_episodes(env: GoalEnv, policy: Policy, params: Any, key: jax.Array, 
 def rollout_from(env: GoalEnv, policy: Policy, params: Any, key: jax.Array, state: State, num_steps: int) -> Episodes:
     """Roll ``policy`` for ``num_steps`` from a batch of states; the episode ends at the first ``done``."""
 
+    keep_obs = getattr(env, "stores_observations", False)  # an optional capability (envs.core.GoalEnv)
+
     def step(carry, k):
         state, alive = carry
         action = policy(params, state.obs, k)
         nxt = jax.vmap(env.step)(state, action)
-        out = (state.sim, state.obs["achieved_goal"], action, nxt.reward, alive)
-        return (nxt, alive * (1.0 - nxt.done)), out
+        seen = (state.sim, state.obs["achieved_goal"], state.obs["observation"] if keep_obs else None)
+        return (nxt, alive * (1.0 - nxt.done)), (seen, action, nxt.reward, alive)
 
     alive0 = jnp.ones(state.reward.shape, jnp.float32)
-    (last, _), (sims, achieved, actions, rewards, alive) = jax.lax.scan(
+    (last, _), (seen, actions, rewards, alive) = jax.lax.scan(
         step, (state, alive0), jax.random.split(key, num_steps)
     )
     to_batch_major = lambda x: jnp.swapaxes(x, 0, 1)
-    sims = jax.tree.map(lambda seq, fin: jnp.concatenate([to_batch_major(seq), fin[:, None]], axis=1), sims, last.sim)
-    achieved = jnp.concatenate([to_batch_major(achieved), last.obs["achieved_goal"][:, None]], axis=1)
+    last_seen = (last.sim, last.obs["achieved_goal"], last.obs["observation"] if keep_obs else None)
+    # states 0..T: the scanned ones, then the last
+    sims, achieved, observation = jax.tree.map(
+        lambda seq, fin: jnp.concatenate([to_batch_major(seq), fin[:, None]], axis=1), seen, last_seen)
     alive = to_batch_major(alive)
     length = jnp.sum(alive, axis=1).astype(jnp.int32)  # alive[t] == 1 for t < L
     idx = jnp.arange(achieved.shape[0])
@@ -93,6 +112,7 @@ def rollout_from(env: GoalEnv, policy: Policy, params: Any, key: jax.Array, stat
         reward=to_batch_major(rewards),
         length=length,
         success=success,
+        observation=observation,
     )
 
 

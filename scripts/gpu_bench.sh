@@ -85,9 +85,11 @@ JOBS
       # differ only in numbers train as one, --vmap-methods). GRIDWORLD_PARALLEL programs train
       # at once (default 14, i.e. all); with fewer, the rest start as threads free up, in
       # --methods order ("all" = METHODS order: Fig. 3a, then the TESTs, then Fig. 5a), so a call
-      # cut short by GRIDWORLD_LIMIT still returns the first methods whole. The log's last 60 lines go in the tarball.
+      # cut short by GRIDWORLD_LIMIT still returns the first methods whole. GRIDWORLD_OPTS: more
+      # experiment options, e.g. "--hid-batch-size 128". The log's last 60 lines go in the tarball.
       lim "${GRIDWORLD_LIMIT:-540}" python3 -m experiments.gridworld --preset paper --methods "${GRIDWORLD_METHODS:-all}" \
         --parallel-methods "${GRIDWORLD_PARALLEL:-14}" --checkpoint-every 1000 --overwrite true --out /tmp/gridworld \
+        ${GRIDWORLD_OPTS:-} \
         | tee /tmp/gridworld_sweep.log
       cp /tmp/gridworld_sweep.log /tmp/gridworld/ 2>/dev/null
       tar czf "$out/gridworld_sweep.tgz" --exclude=checkpoints -C /tmp gridworld ;;

@@ -209,6 +209,30 @@ def test_targets_follow_every_n_gradient_steps(point, every, polyak, synced):
     assert all(same) if synced else not any(same)
 
 
+class StoringPointReach(type(envs.make("PointReach"))):
+    """PointReach, told to store its (goal-free) observations as Fetch does."""
+    stores_observations = True
+
+
+@pytest.mark.parametrize("method", ["HER+PEHID joint"])
+def test_stored_observations_train_exactly_as_reobserved_sims(point, method):
+    """Episodes keep the observations, the replay drops the sims and swaps goals: same samples,
+    same training, bit for bit, as re-observing stored sims."""
+    storing = StoringPointReach(point.config)
+    eps = collect_episodes(storing, lambda p, obs, k: jax.random.uniform(k, (8, 2), minval=-1, maxval=1), None,
+                           jax.random.key(1), 8)
+    assert eps.observation is not None and eps.observation.shape == (8, 21, 2)
+    np.testing.assert_array_equal(np.asarray(eps.observation), np.asarray(eps.sim.pos))
+    config = ContinuousConfig(**{**BASE, "num_iterations": 4, "eval_every": 2, "updates_per_iteration": 8},
+                              **METHODS[method][0])
+    keys = jax.random.split(jax.random.key(5), 2)
+    runner_a, a = run(make_train(point, config), keys)
+    runner_b, b = run(make_train(storing, config), keys)
+    assert runner_b.replay.data.sim is None and runner_a.replay.data.observation is None
+    chex.assert_trees_all_equal(a, b)
+    chex.assert_trees_all_equal(runner_a.actor, runner_b.actor)
+
+
 def test_chunk_does_not_retrace(point):
     config = ContinuousConfig(**{**BASE, "num_iterations": 6, "eval_every": 2, "updates_per_iteration": 2},
                               her_prob=0.8, hid="pchid", k_max=2, test="interaction", combine="joint")

@@ -60,7 +60,8 @@ def test_help_lists_every_option_with_default(capsys):
 
 
 @pytest.mark.parametrize("argv, word", [(["--methods", "nonsense"], "nonsense"), (["--episodes", "-5"], "episodes"),
-                                        (["--size", "3"], "size")])
+                                        (["--size", "3"], "size"), (["--hid-batch-size", "0"], "hid-batch-size"),
+                                        (["--hid-lr", "0"], "hid-lr")])
 def test_gridworld_rejects_bad_options_before_compiling(argv, word):
     proc = subprocess.run([sys.executable, "-m", "experiments.gridworld", *argv], capture_output=True, text=True,
                           timeout=120)
@@ -134,3 +135,20 @@ def test_bitflip_vmapped_methods_match_separate_runs_and_resume(tmp_path):
     for name, r in full["methods"].items():
         for key in ("success_mean", "return_last100_mean", "env_steps"):
             assert resumed["methods"][name][key] == r[key], (name, key)
+
+
+def test_gridworld_hid_options_reach_the_method_configs():
+    exp = gridworld.GridWorldExperiment(hid_batch_size=128, hid_lr=1e-3)
+    config = gridworld.method_config("PCHID ground truth", exp)
+    assert (config.hid_batch_size, config.hid_lr) == (128, 1e-3)
+    assert (config.batch_size, config.lr) == (32, 1e-3)  # DQN's own settings are untouched
+
+
+def test_gridworld_table_shows_the_paper_only_for_16x16(capsys):
+    summary = {"methods": {"DQN+HER": {"success_mean": 0.5, "success_std": 0.1, "final_k_mean": 1.0,
+                                       "wall_clock_s": 3.0}}}
+    gridworld.print_table(summary, with_paper=True)
+    assert " 0.38 " in capsys.readouterr().out
+    gridworld.print_table(summary, with_paper=False)
+    row = capsys.readouterr().out.splitlines()[1]
+    assert "0.38" not in row and row.split()[4] == "-"

@@ -165,6 +165,20 @@ def test_reach_stored_state_resumes_exactly():
 
 
 # ------------------------------------------------------------------ FetchPush
+def test_push_observation_is_goal_free():
+    """The ``stores_observations`` contract: relabelling a state changes ``desired_goal`` alone, so
+    a replay may keep the observation and swap the goal (hid_jax.replay)."""
+    env, step, _ = setup("FetchPush")
+    assert env.stores_observations
+    st = step(env.reset_to(jnp.array([0.05, -0.03]), jnp.array([1.3, 0.7, 0.42])), jnp.array([0.3, -0.2, 0.1, 0.5]))
+    goal = jnp.array([1.2, 0.8, 0.5], jnp.float32)
+    obs = jax.jit(env.observe)(st.sim, goal)
+    assert set(obs) == set(st.obs) == {"observation", "achieved_goal", "desired_goal"}
+    np.testing.assert_array_equal(np.asarray(obs["observation"]), np.asarray(st.obs["observation"]))
+    np.testing.assert_array_equal(np.asarray(obs["achieved_goal"]), np.asarray(st.obs["achieved_goal"]))
+    np.testing.assert_array_equal(np.asarray(obs["desired_goal"]), np.asarray(goal))
+
+
 def test_push_reset_sampling():
     env, _, _ = setup("FetchPush")
     g0 = env.initial_gripper_xpos

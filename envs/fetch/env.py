@@ -102,6 +102,7 @@ class FetchEnv(GoalEnv):
 
     Config = FetchConfig
     terminate_on_success = False
+    stores_observations = True  # the observation is goal-free and costs forward kinematics
     task_name: str = ""
 
     def __init__(self, config: FetchConfig = FetchConfig()):
