@@ -236,7 +236,7 @@ class GridWorld(GoalEnv):
         VIN counts the states of a Dijkstra path with diagonal moves weighing sqrt(2), which
         can have more states than the fewest-moves path used here: this budget is never larger.
         """
-        return 2 * (self.optimal_steps(state) + 1) - 1
+        return 2 * self.optimal_steps(state) + 1  # 2 (n + 1) states: 2n + 1 moves
 
     def evaluation_set(self, n: int = 1000, seed: int = EVAL_SEED) -> State:
         """A fixed batch of ``n`` maps (States with a leading axis) from a seed no training key uses."""

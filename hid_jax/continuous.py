@@ -369,10 +369,8 @@ def make_train(env: GoalEnv, config: ContinuousConfig, eval_key: Optional[jax.Ar
             passed = hidlib.ground_truth_test(env, cands)
         else:
             passed = hidlib.one_step_test(cands)
-        buf, metrics = hidlib.store_accepted(env, runner.hid_buffer, cands, passed, c.k_max, slot_per_k=pchid)
-        if c.test == "interaction":
-            metrics["test_untested"] = hidlib.untested_pairs(cands, c.k_max, c.test_fraction)
-        return buf, metrics
+        return hidlib.store_accepted(env, runner.hid_buffer, cands, passed, c.k_max, slot_per_k=pchid,
+                                     tested_fraction=c.test_fraction if c.test == "interaction" else None)
 
     # ---------------------------------------------------------------- one gradient step
     def critic_loss_fn(critic, runner: Runner, x, u, reward, terminal, next_x):

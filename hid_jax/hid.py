@@ -226,12 +226,14 @@ def test_quality(accepted: jax.Array, truth: jax.Array, considered: jax.Array) -
 
 
 def store_accepted(env: GoalEnv, buffer: replay.ItemBuffer, cands: Candidates, passed: jax.Array, k_max: int,
-                   slot_per_k: bool) -> Tuple[replay.ItemBuffer, Dict[str, jax.Array]]:
+                   slot_per_k: bool, tested_fraction: Optional[float] = None
+                   ) -> Tuple[replay.ItemBuffer, Dict[str, jax.Array]]:
     """Add the usable candidates that ``passed`` the TEST to the HID buffer; report TEST metrics.
 
     ``slot_per_k``: PCHID's B_1..B_K (slot k - 1); otherwise PEHID's one merged slot.
     Where the env knows true distances (``steps_to``), accuracy and recall against
-    ground truth over the k >= 2 candidates are reported too.
+    ground truth over the k >= 2 candidates are reported too.  ``tested_fraction``: the
+    Interaction TEST's ``fraction``, to report the pairs it left untested (``test_untested``).
     """
     usable = cands.valid & ~cands.trivial
     accepted = usable & passed
@@ -241,6 +243,8 @@ def store_accepted(env: GoalEnv, buffer: replay.ItemBuffer, cands: Candidates, p
         metrics.update(test_quality(passed, truth, usable & (cands.k >= 2)))
     per_k = jnp.sum(accepted[:, None] & (cands.k[:, None] == jnp.arange(1, k_max + 1)[None]), axis=0)
     metrics["accepted_per_k"] = per_k.astype(jnp.float32)
+    if tested_fraction is not None:
+        metrics["test_untested"] = untested_pairs(cands, k_max, tested_fraction)
     items = {"sim": cands.sim, "goal": cands.goal, "action": cands.action, "k": cands.k}
     slot = cands.k - 1 if slot_per_k else jnp.zeros_like(cands.k)
     return replay.item_buffer_add(buffer, items, slot, accepted), metrics

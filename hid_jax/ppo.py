@@ -352,10 +352,8 @@ def make_train(env: GoalEnv, config: PPOConfig, eval_key: Optional[jax.Array] = 
             passed = hidlib.ground_truth_test(env, cands)
         else:
             passed = hidlib.one_step_test(cands)
-        buf, metrics = hidlib.store_accepted(env, runner.hid_buffer, cands, passed, c.k_max, slot_per_k=pchid)
-        if c.test == "interaction":
-            metrics["test_untested"] = hidlib.untested_pairs(cands, c.k_max, c.test_fraction)
-        return buf, metrics
+        return hidlib.store_accepted(env, runner.hid_buffer, cands, passed, c.k_max, slot_per_k=pchid,
+                                     tested_fraction=c.test_fraction if c.test == "interaction" else None)
 
     # ---------------------------------------------------------------- the PPO batch
     def ppo_batch(runner: Runner, episodes, key) -> Dict[str, jax.Array]:

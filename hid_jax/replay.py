@@ -25,7 +25,7 @@ from flax import struct
 
 from envs.core import GoalEnv
 from hid_jax.parallel import shard_batch
-from hid_jax.rollout import Episodes
+from hid_jax.rollout import Episodes, goal_free_obs
 
 
 # --------------------------------------------------------------------------- episodes
@@ -95,10 +95,10 @@ def episode_replay_sample(buf: EpisodeReplay, env: GoalEnv, key: jax.Array, batc
     reward = env.compute_reward(next_achieved, goal)
     success = env.is_success(next_achieved, goal)
     terminal = success if env.terminate_on_success else jnp.zeros_like(success)
+
     def observe(step):
         if buf.data.observation is not None:  # stored, goal-free: relabel by swapping desired_goal
-            return {"observation": buf.data.observation[ep, step], "achieved_goal": achieved[ep, step],
-                    "desired_goal": goal.astype(achieved.dtype)}
+            return goal_free_obs(buf.data.observation[ep, step], achieved[ep, step], goal)
         return jax.vmap(env.observe)(jax.tree.map(lambda x: x[ep, step], buf.data.sim), goal)
 
     out = Transitions(

@@ -58,8 +58,7 @@ class Episodes:
         (E, G): from the stored observations where there are some, else re-observed."""
         if self.observation is None:
             return jax.vmap(jax.vmap(env.observe, in_axes=(0, None)))(self.sim, goal)
-        goal = jnp.broadcast_to(goal[:, None].astype(self.achieved.dtype), self.achieved.shape)
-        return {"observation": self.observation, "achieved_goal": self.achieved, "desired_goal": goal}
+        return goal_free_obs(self.observation, self.achieved, jnp.broadcast_to(goal[:, None], self.achieved.shape))
 
     def observations(self, env: GoalEnv) -> jax.Array:
         """(E, T+1, ...) ``obs["observation"]`` of every state."""
@@ -68,6 +67,12 @@ class Episodes:
     def returns(self) -> jax.Array:
         """(E,) undiscounted return of each episode over its real steps."""
         return jnp.sum(self.reward * self.valid_steps(), axis=1)
+
+
+def goal_free_obs(observation: jax.Array, achieved: jax.Array, goal: jax.Array) -> Dict[str, jax.Array]:
+    """The observation dict of a stored state relabelled to ``goal``, for envs that
+    ``stores_observations`` (the goal enters only as ``desired_goal``)."""
+    return {"observation": observation, "achieved_goal": achieved, "desired_goal": goal.astype(achieved.dtype)}
 
 
 def collect_episodes(env: GoalEnv, policy: Policy, params: Any, key: jax.Array, num_envs: int) -> Episodes:
