@@ -323,13 +323,9 @@ def make_train(env: GoalEnv, config: ContinuousConfig, eval_key: Optional[jax.Ar
         critic = critic_net.init(k_critic, x, u) if c.uses_rl else None
         hid_params = actor_net.init(k_hid, x) if (c.uses_hid and not c.shared_network) else None
         obs_norm, goal_norm = normalizer_init(obs_dim), normalizer_init(goal_dim)
-        example_eps = collect_episodes(env, behaviour, (actor, hid_params, obs_norm, goal_norm), k_ep, 1)
-        item = {
-            "sim": jax.tree.map(lambda x: x[0, 0], example_eps.sim),
-            "goal": example_eps.achieved[0, 0],
-            "action": example_eps.action[0, 0],
-            "k": jnp.zeros((), jnp.int32),
-        }
+        # Shapes only (jax.eval_shape): an env rollout traced here would cost an MJX compile.
+        example_eps = jax.eval_shape(
+            lambda k: collect_episodes(env, behaviour, (actor, hid_params, obs_norm, goal_norm), k, 1), k_ep)
         return Runner(
             actor=actor,
             actor_target=actor if c.uses_rl else None,
@@ -342,7 +338,8 @@ def make_train(env: GoalEnv, config: ContinuousConfig, eval_key: Optional[jax.Ar
             obs_norm=obs_norm,
             goal_norm=goal_norm,
             replay=replay.episode_replay_init(example_eps, replay_episodes) if c.uses_rl else None,
-            hid_buffer=replay.item_buffer_init(item, num_slots, c.hid_buffer_size) if c.uses_hid else None,
+            hid_buffer=(replay.item_buffer_init(hidlib.hid_item_shapes(env, example_eps), num_slots, c.hid_buffer_size)
+                        if c.uses_hid else None),
             schedule=hidlib.k_schedule_init(1 if pchid else c.k_max, c.k_growth_window),
             key=key,
             iteration=jnp.zeros((), jnp.int32),
@@ -404,7 +401,7 @@ def make_train(env: GoalEnv, config: ContinuousConfig, eval_key: Optional[jax.Ar
         if c.uses_hid:
             active = jnp.arange(num_slots) < (runner.schedule.k if pchid else num_slots)
             items, valid = replay.item_buffer_sample(runner.hid_buffer, k_hid, c.hid_batch_size, active)
-            hid_x = feats(jax.vmap(env.observe)(items["sim"], items["goal"]))
+            hid_x = feats(hidlib.item_obs(env, items))
             hid_u = to_unit(rows(items["action"]))
         if c.uses_rl:
             batch = replay.episode_replay_sample(runner.replay, env, k_rl, c.batch_size, c.her_prob, c.her_strategy)
@@ -436,21 +433,36 @@ def make_train(env: GoalEnv, config: ContinuousConfig, eval_key: Optional[jax.Ar
                     runner.schedule, hid_loss, c.k_max, c.k_growth_threshold, valid=valid[0]))
         return runner.replace(gradient_steps=runner.gradient_steps + 1), metrics
 
-    # ---------------------------------------------------------------- one iteration
-    def iteration(runner: Runner, _):
-        key, k_roll, k_test, k_upd = jax.random.split(runner.key, 4)
-        runner = runner.replace(key=key)
-        episodes = collect_episodes(env, behaviour, bundle_of(runner), k_roll, c.num_envs)
+    # ---------------------------------------------------------------- one iteration, in stages
+    # The stages are also the trainer's ``stages``, so a benchmark times exactly what trains.
+    def collect(runner: Runner, key):
+        """Roll the behaviour policy; update the normalisers; add the episodes to the replay."""
+        episodes = collect_episodes(env, behaviour, bundle_of(runner), key, c.num_envs)
         metrics = {"episode_return": jnp.mean(episodes.returns()), "episode_success": jnp.mean(episodes.success)}
         runner = update_normalizers(runner, episodes)
         if c.uses_rl:
             runner = runner.replace(replay=replay.episode_replay_add(runner.replay, episodes))
-        if c.uses_hid:
-            buf, test_metrics = relabel_and_test(runner, episodes, k_test)
-            runner = runner.replace(hid_buffer=buf)
-            metrics.update(test_metrics)
-        runner, upd = jax.lax.scan(gradient_step, runner, jax.random.split(k_upd, c.updates_per_iteration))
-        metrics.update({name: jnp.mean(v) for name, v in upd.items()})
+        return runner, episodes, metrics
+
+    def relabel_test_store(runner: Runner, episodes, key):
+        """HID: relabel every k-step pair, TEST it, add the accepted ones to the HID buffer."""
+        if not c.uses_hid:
+            return runner, {}
+        buf, test_metrics = relabel_and_test(runner, episodes, key)
+        return runner.replace(hid_buffer=buf), test_metrics
+
+    def update(runner: Runner, key):
+        """``updates_per_iteration`` gradient steps."""
+        runner, upd = jax.lax.scan(gradient_step, runner, jax.random.split(key, c.updates_per_iteration))
+        return runner, {name: jnp.mean(v) for name, v in upd.items()}
+
+    def iteration(runner: Runner, _):
+        key, k_roll, k_test, k_upd = jax.random.split(runner.key, 4)
+        runner, episodes, metrics = collect(runner.replace(key=key), k_roll)
+        runner, test_metrics = relabel_test_store(runner, episodes, k_test)
+        runner, upd = update(runner, k_upd)
+        metrics.update(test_metrics)
+        metrics.update(upd)
         metrics["k"] = runner.schedule.k.astype(jnp.float32)
         return runner.replace(iteration=runner.iteration + 1), metrics
 
@@ -458,5 +470,7 @@ def make_train(env: GoalEnv, config: ContinuousConfig, eval_key: Optional[jax.Ar
         episodes = rollout_from(env, deterministic, bundle_of(runner), jax.random.key(0), eval_states, t_len)
         return {"eval_success": jnp.mean(episodes.success)}  # is_success at the last step
 
-    return chunked_trainer(init, iteration, evaluate, c,
-                           policy=lambda runner, obs: deterministic(bundle_of(runner), obs, None))
+    trainer = chunked_trainer(init, iteration, evaluate, c,
+                              policy=lambda runner, obs: deterministic(bundle_of(runner), obs, None))
+    return trainer._replace(stages={"collect": collect, "relabel_test_store": relabel_test_store,
+                                    "update": update, "evaluate": evaluate})

@@ -196,13 +196,8 @@ def make_train(env: GoalEnv, config: DiscreteConfig, eval_states: Optional[State
         rnd_on = c.uses_hid and c.test == "rnd"
         rnd_target = embed.init(k_rt, example_obs) if rnd_on else None
         rnd_params = embed.init(k_rp, example_obs) if rnd_on else None
-        example_eps = collect_episodes(env, behaviour, (q_params, hid_params), k_ep, 1)
-        item = {
-            "sim": jax.tree.map(lambda x: x[0, 0], example_eps.sim),
-            "goal": example_eps.achieved[0, 0],
-            "action": example_eps.action[0, 0],
-            "k": jnp.zeros((), jnp.int32),
-        }
+        example_eps = jax.eval_shape(lambda k: collect_episodes(env, behaviour, (q_params, hid_params), k, 1),
+                                     k_ep)  # shapes only: nothing traced into the program
         return Runner(
             q_params=q_params if c.uses_rl or c.shared_network else None,
             q_target=q_params if c.uses_rl else None,
@@ -213,7 +208,8 @@ def make_train(env: GoalEnv, config: DiscreteConfig, eval_states: Optional[State
             rnd_params=rnd_params,
             rnd_opt=rnd_tx.init(rnd_params) if rnd_on else None,
             replay=replay.episode_replay_init(example_eps, replay_episodes) if c.uses_rl else None,
-            hid_buffer=replay.item_buffer_init(item, num_slots, c.hid_buffer_size) if c.uses_hid else None,
+            hid_buffer=(replay.item_buffer_init(hidlib.hid_item_shapes(env, example_eps), num_slots, c.hid_buffer_size)
+                        if c.uses_hid else None),
             schedule=hidlib.k_schedule_init(1 if pchid else c.k_max, c.k_growth_window),
             key=key,
             iteration=jnp.zeros((), jnp.int32),
@@ -270,7 +266,7 @@ def make_train(env: GoalEnv, config: DiscreteConfig, eval_states: Optional[State
         if c.uses_hid:
             active = jnp.arange(num_slots) < (runner.schedule.k if pchid else num_slots)
             items, valid = replay.item_buffer_sample(runner.hid_buffer, k_hid, c.hid_batch_size, active)
-            hid_obs = jax.vmap(env.observe)(items["sim"], items["goal"])
+            hid_obs = hidlib.item_obs(env, items)
             hid_action = items["action"]
         if c.uses_rl:
             batch = replay.episode_replay_sample(runner.replay, env, k_rl, c.batch_size, c.her_prob, c.her_strategy)

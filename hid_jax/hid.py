@@ -29,7 +29,7 @@ from flax import struct
 
 from envs.core import GoalEnv
 from hid_jax import replay
-from hid_jax.rollout import Episodes, Policy, first_success_step
+from hid_jax.rollout import Episodes, Policy, first_success_step, goal_free_obs
 
 TESTS = ("interaction", "rnd", "ground_truth", "one_step")
 
@@ -100,6 +100,8 @@ class Candidates:
     k: jax.Array  # (N,) int32 horizon, 1..k_max
     valid: jax.Array  # (N,) bool: t + k <= L and k is in the active set
     trivial: jax.Array  # (N,) bool: s_t already achieves g'
+    achieved: Optional[jax.Array] = None  # (N, G) m(s_t)
+    observation: Optional[jax.Array] = None  # (N, ...) s_t's stored observation (env.stores_observations)
 
 
 def make_candidates(env: GoalEnv, episodes: Episodes, k_max: int, k_active: jax.Array) -> Candidates:
@@ -112,11 +114,13 @@ def make_candidates(env: GoalEnv, episodes: Episodes, k_max: int, k_active: jax.
     goal = episodes.achieved[ep, future]  # (E, T, K, G)
     valid = (t + k <= episodes.length[:, None, None]) & (k <= k_active)
     shape = (e, t_len, k_max)
-    sim = jax.tree.map(lambda x: jnp.broadcast_to(x[:, :t_len, None], shape + x.shape[2:]), episodes.sim)
+    at_t = lambda x: jnp.broadcast_to(x[:, :t_len, None], shape + x.shape[2:])  # s_t for every k
+    sim = jax.tree.map(at_t, episodes.sim)
     action = jnp.broadcast_to(episodes.action[:, :, None], shape + episodes.action.shape[2:])
-    achieved_t = jnp.broadcast_to(episodes.achieved[:, :t_len, None], goal.shape)
+    achieved_t = at_t(episodes.achieved)
     trivial = env.is_success(achieved_t, goal) > 0
     flat = lambda x: x.reshape((-1,) + x.shape[3:])
+    observation = None if episodes.observation is None else flat(at_t(episodes.observation))
     return Candidates(
         sim=jax.tree.map(flat, sim),
         goal=flat(goal),
@@ -124,12 +128,39 @@ def make_candidates(env: GoalEnv, episodes: Episodes, k_max: int, k_active: jax.
         k=flat(jnp.broadcast_to(k, shape)).astype(jnp.int32),
         valid=flat(jnp.broadcast_to(valid, shape)),
         trivial=flat(trivial),
+        achieved=flat(achieved_t),
+        observation=observation,
     )
+
+
+def hid_items(cands: Candidates) -> Dict[str, Any]:
+    """What the HID buffer keeps of each candidate: g', a_t, k and s_t, as its stored observation
+    (and m(s_t)) where the env ``stores_observations``, else as its sim.  Storing the observation
+    spares every HID gradient step the env's observation (forward kinematics on Fetch)."""
+    if cands.observation is None:
+        state = {"sim": cands.sim}
+    else:
+        state = {"observation": cands.observation, "achieved": cands.achieved}
+    return {**state, "goal": cands.goal, "action": cands.action, "k": cands.k}
+
+
+def item_obs(env: GoalEnv, items: Dict[str, Any]) -> Dict[str, jax.Array]:
+    """Observations of a batch of :func:`hid_items` rows, s_t relabelled to g' (the HID network input)."""
+    if "observation" in items:
+        return goal_free_obs(items["observation"], items["achieved"], items["goal"])
+    return jax.vmap(env.observe)(items["sim"], items["goal"])
+
+
+def hid_item_shapes(env: GoalEnv, example: Episodes) -> Dict[str, jax.ShapeDtypeStruct]:
+    """The shapes of one :func:`hid_items` row (no batch axis), from episodes or their shapes, for
+    ``replay.item_buffer_init``; nothing is computed."""
+    items = jax.eval_shape(lambda e: hid_items(make_candidates(env, e, 1, 1)), example)
+    return jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape[1:], x.dtype), items)
 
 
 def candidate_obs(env: GoalEnv, cands: Candidates) -> Dict[str, jax.Array]:
     """Observations of s_t relabelled to g' (the HID network input)."""
-    return jax.vmap(env.observe)(cands.sim, cands.goal)
+    return item_obs(env, hid_items(cands))
 
 
 # --------------------------------------------------------------------------- TESTs
@@ -245,7 +276,7 @@ def store_accepted(env: GoalEnv, buffer: replay.ItemBuffer, cands: Candidates, p
     metrics["accepted_per_k"] = per_k.astype(jnp.float32)
     if tested_fraction is not None:
         metrics["test_untested"] = untested_pairs(cands, k_max, tested_fraction)
-    items = {"sim": cands.sim, "goal": cands.goal, "action": cands.action, "k": cands.k}
+    items = hid_items(cands)
     slot = cands.k - 1 if slot_per_k else jnp.zeros_like(cands.k)
     return replay.item_buffer_add(buffer, items, slot, accepted), metrics
 

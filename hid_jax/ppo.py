@@ -314,8 +314,9 @@ def make_train(env: GoalEnv, config: PPOConfig, eval_key: Optional[jax.Array] = 
             critic = critic_net.init(k_critic, x)
         hid_params = mean_net.init(k_hid, x) if (c.uses_hid and not c.shared_network) else None
         hid_target = policy["actor"] if c.shared_network else hid_params
-        item = {"sim": example.sim, "goal": example.obs["achieved_goal"],
-                "action": jnp.zeros(space.shape, jnp.float32), "k": jnp.zeros((), jnp.int32)}
+        obs_norm, goal_norm = normalizer_init(obs_dim), normalizer_init(goal_dim)
+        example_eps = jax.eval_shape(  # shapes only: nothing traced into the program
+            lambda k: collect_episodes(env, behaviour, (policy, hid_params, obs_norm, goal_norm), k, 1), key)
         return Runner(
             policy=policy,
             policy_opt=policy_tx.init(policy) if c.uses_rl else None,
@@ -323,9 +324,10 @@ def make_train(env: GoalEnv, config: PPOConfig, eval_key: Optional[jax.Array] = 
             critic_opt=critic_tx.init(critic) if c.uses_rl else None,
             hid_params=hid_params,
             hid_opt=hid_tx.init(hid_target) if c.uses_hid else None,
-            obs_norm=normalizer_init(obs_dim),
-            goal_norm=normalizer_init(goal_dim),
-            hid_buffer=replay.item_buffer_init(item, num_slots, c.hid_buffer_size) if c.uses_hid else None,
+            obs_norm=obs_norm,
+            goal_norm=goal_norm,
+            hid_buffer=(replay.item_buffer_init(hidlib.hid_item_shapes(env, example_eps), num_slots, c.hid_buffer_size)
+                        if c.uses_hid else None),
             schedule=hidlib.k_schedule_init(1 if pchid else c.k_max, c.k_growth_window),
             key=key,
             iteration=jnp.zeros((), jnp.int32),
@@ -426,7 +428,7 @@ def make_train(env: GoalEnv, config: PPOConfig, eval_key: Optional[jax.Array] = 
     def hid_step(runner: Runner, key):
         active = jnp.arange(num_slots) < (runner.schedule.k if pchid else num_slots)
         items, valid = replay.item_buffer_sample(runner.hid_buffer, key, c.hid_batch_size, active)
-        x = features(runner.obs_norm, runner.goal_norm, jax.vmap(env.observe)(items["sim"], items["goal"]))
+        x = features(runner.obs_norm, runner.goal_norm, hidlib.item_obs(env, items))
         u = to_unit(jnp.clip(items["action"], space.low, space.high))  # the executed action
         params = runner.policy["actor"] if c.shared_network else runner.hid_params
         loss, grads = jax.value_and_grad(hid_loss_fn)(params, x, u, valid)

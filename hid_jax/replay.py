@@ -10,7 +10,8 @@ Both store env ``sim`` pytrees rather than observations, and rebuild the
 observation for whatever goal is needed with ``env.observe``, except where the env
 ``stores_observations`` (goal-free observations that are costly to recompute, as on
 Fetch): the episode replay then keeps each state's observation instead of its sim and
-relabels by setting ``desired_goal``, so a gradient step re-observes nothing.  Written by hand
+relabels by setting ``desired_goal``, so a gradient step re-observes nothing (the HID
+buffer does the same: ``hid.hid_items``).  Written by hand
 rather than with flashbax: the masked, per-slot insertion and the episode-level
 HER sampling are a few lines here and would need wrappers around its buffers.
 """
@@ -43,7 +44,8 @@ def _stored(episodes: Episodes) -> Episodes:
 
 
 def episode_replay_init(example: Episodes, capacity: int) -> EpisodeReplay:
-    """An empty buffer of ``capacity`` episodes shaped like one row of ``example``."""
+    """An empty buffer of ``capacity`` episodes shaped like one row of ``example`` (episodes or
+    their ``jax.eval_shape``)."""
     data = jax.tree.map(lambda x: jnp.zeros((capacity,) + x.shape[1:], x.dtype), _stored(example))
     return EpisodeReplay(data=data, insert=jnp.zeros((), jnp.int32), size=jnp.zeros((), jnp.int32))
 
@@ -122,8 +124,10 @@ class ItemBuffer:
 
 
 def item_buffer_init(example_item: Any, num_slots: int, capacity: int) -> ItemBuffer:
-    """Empty ``num_slots`` ring buffers of ``capacity`` items shaped like ``example_item`` (no batch axis)."""
-    data = jax.tree.map(lambda x: jnp.zeros((num_slots, capacity) + jnp.shape(x), jnp.asarray(x).dtype), example_item)
+    """Empty ``num_slots`` ring buffers of ``capacity`` items shaped like ``example_item`` (no batch
+    axis; arrays or ``jax.ShapeDtypeStruct`` leaves)."""
+    data = jax.tree.map(lambda x: jnp.zeros((num_slots, capacity) + x.shape, x.dtype),
+                        jax.tree.map(lambda x: x if hasattr(x, "dtype") else jnp.asarray(x), example_item))
     zeros = jnp.zeros((num_slots,), jnp.int32)
     return ItemBuffer(data=data, insert=zeros, size=zeros)
 

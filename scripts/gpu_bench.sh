@@ -95,7 +95,7 @@ JOBS
       tar czf "$out/gridworld_sweep.tgz" --exclude=checkpoints -C /tmp gridworld ;;
     fetch_train|fetch_parts)
       # FetchPush PEHID (+DDPG+HER, joint): fetch_train runs it to the end (time to 0.9 in its
-      # summary); fetch_parts times one chunk and its parts, one process per variant.
+      # summary); fetch_parts times each stage of an iteration (benchmarks/fetch_train_speed.py --stages).
       # FETCH_OPTS: experiment options, e.g. "--num-envs 512 --steps 5120000 ...".
       opts="${FETCH_OPTS:---num-envs 256 --steps 1280000 --eval-every 10 --updates-per-iteration 200 --batch-size 4096 --test-fraction 0.25}"
       if [ "$part" = fetch_train ]; then
@@ -103,15 +103,11 @@ JOBS
           --checkpoint-every 1000 --overwrite true --out /tmp/fetch_push
         tar czf "$out/fetch_push.tgz" --exclude=checkpoints -C /tmp fetch_push
       else
+        # One process: the trainer's stages, compiled side by side, then each timed alone (the
+        # four-process variant split queued its timings behind every compile and ran out of time).
         kv=$(python3 -c "import sys;a=sys.argv[1].split();print(';'.join(a[i][2:].replace('-','_')+'='+a[i+1] for i in range(0,len(a),2)))" "$opts")
-        sp="benchmarks.fetch_train_speed --task FetchPush --method PEHID --options $kv"
-        par 500 <<JOBS
-base||$sp
-no_updates||$sp --no-base --variants updates_per_iteration=1
-no_test||$sp --no-base --variants updates_per_iteration=1;k_max=1
-no_relabel||$sp --no-base --variants updates_per_iteration=1;k_max=1;her_prob=0.0
-JOBS
-        python3 -m benchmarks.merge_results "$out/fetch_train_parts.json" /tmp/par/*.json
+        lim "${FETCH_LIMIT:-540}" python3 -m benchmarks.fetch_train_speed --task FetchPush --method PEHID --stages \
+          --options "$kv" --out "$out/fetch_train_parts.json"
       fi ;;
     fetch_check)
       # Issue-4 checks that fit a short call (~5 min on one H100, FETCH_CHECK_LIMIT): the GPU gain
@@ -126,6 +122,20 @@ JOBS
       MUJOCO_GL=egl lim 40 python3 -m benchmarks.fetch_render_check --out "$out/fetch_frames.png"
       python3 -m benchmarks.merge_results "$out/fetch_check.json" /tmp/par/*.json
       tar czf "$out/fetch_check_logs.tgz" -C /tmp/par . ;;
+    fetch_race)
+      # FetchPush PEHID runs side by side on the one GPU, one per FETCH_RUNS line "name|options"
+      # (each to the end or FETCH_LIMIT): each run's wall-clock is an upper bound on its solo one
+      # (they share the GPU and the CPU cores), so a time to 0.9 seen here holds alone too.
+      mkdir -p /tmp/fetch_race
+      while IFS='|' read -r name opts; do
+        [ -z "$name" ] && continue
+        ( timeout -k 20 "${FETCH_LIMIT:-540}" python3 -m experiments.fetch_push --preset paper --methods PEHID \
+            --seeds 1 $opts --checkpoint-every 1000 --overwrite true --out "/tmp/fetch_race/$name" 2>&1 \
+            | grep --line-buffered -v -i -E "warning|warp" > "$out/$name.log"; echo "rc=${PIPESTATUS[0]}" >> "$out/$name.log" ) &
+      done <<< "${FETCH_RUNS:?name|options lines}"
+      wait
+      for f in "$out"/*.log; do echo "--- $f"; tail -5 "$f"; done
+      tar czf "$out/fetch_race.tgz" --exclude=checkpoints -C /tmp fetch_race ;;
     setup) ;;  # the preamble alone: install the wheels and loaders before parts start side by side
     render_check)
       MUJOCO_GL=egl lim 240 python3 -m benchmarks.fetch_render_check --out "$out/fetch_frames.png" ;;

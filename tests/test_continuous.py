@@ -14,6 +14,7 @@ from hid_jax.continuous import (ContinuousConfig, make_train, normalize, normali
                                 normalizer_update, run)
 from hid_jax.losses import actor_loss, critic_loss, critic_targets
 from hid_jax.rollout import collect_episodes, first_success_step
+from tests.storing import StoringPointReach
 
 BASE = dict(num_envs=16, num_iterations=200, eval_every=50, updates_per_iteration=40, batch_size=128,
             hid_batch_size=128, hidden=(64, 64), replay_transitions=20_000, hid_buffer_size=20_000)
@@ -209,15 +210,10 @@ def test_targets_follow_every_n_gradient_steps(point, every, polyak, synced):
     assert all(same) if synced else not any(same)
 
 
-class StoringPointReach(type(envs.make("PointReach"))):
-    """PointReach, told to store its (goal-free) observations as Fetch does."""
-    stores_observations = True
-
-
 @pytest.mark.parametrize("method", ["HER+PEHID joint"])
 def test_stored_observations_train_exactly_as_reobserved_sims(point, method):
-    """Episodes keep the observations, the replay drops the sims and swaps goals: same samples,
-    same training, bit for bit, as re-observing stored sims."""
+    """Episodes keep the observations, the replay and the HID buffer drop the sims and swap goals:
+    same samples, same training, bit for bit, as re-observing stored sims."""
     storing = StoringPointReach(point.config)
     eps = collect_episodes(storing, lambda p, obs, k: jax.random.uniform(k, (8, 2), minval=-1, maxval=1), None,
                            jax.random.key(1), 8)
@@ -229,8 +225,33 @@ def test_stored_observations_train_exactly_as_reobserved_sims(point, method):
     runner_a, a = run(make_train(point, config), keys)
     runner_b, b = run(make_train(storing, config), keys)
     assert runner_b.replay.data.sim is None and runner_a.replay.data.observation is None
+    assert set(runner_a.hid_buffer.data) == {"sim", "goal", "action", "k"}
+    assert set(runner_b.hid_buffer.data) == {"observation", "achieved", "goal", "action", "k"}
+    assert int(runner_b.hid_buffer.size.sum()) > 0
     chex.assert_trees_all_equal(a, b)
     chex.assert_trees_all_equal(runner_a.actor, runner_b.actor)
+
+
+def test_stages_compose_to_one_iteration(point):
+    """``trainer.stages`` (what benchmarks time) chained with the iteration's key splits give the
+    chunk's iteration: same buffers, same parameters, same evaluation."""
+    config = ContinuousConfig(**{**BASE, "num_iterations": 1, "eval_every": 1, "updates_per_iteration": 3},
+                              her_prob=0.8, hid="pehid", k_max=2, test="interaction")
+    trainer = make_train(point, config)
+    start = trainer.init(jax.random.key(0))
+    runner, metrics = jax.jit(trainer.chunk)(start)
+    st = {name: jax.jit(fn) for name, fn in trainer.stages.items()}
+    key, k_roll, k_test, k_upd = jax.random.split(start.key, 4)
+    r, episodes, _ = st["collect"](start.replace(key=key), k_roll)
+    r, test_metrics = st["relabel_test_store"](r, episodes, k_test)
+    r, _ = st["update"](r, k_upd)
+    assert int(r.replay.size) == int(runner.replay.size) == config.num_envs
+    np.testing.assert_array_equal(np.asarray(r.hid_buffer.size), np.asarray(runner.hid_buffer.size))
+    np.testing.assert_array_equal(np.asarray(test_metrics["accepted_per_k"]),
+                                  np.asarray(metrics["train"]["accepted_per_k"][0]))
+    chex.assert_trees_all_close(r.actor, runner.actor, atol=1e-6)
+    chex.assert_trees_all_close(r.critic, runner.critic, atol=1e-6)
+    assert float(st["evaluate"](r)["eval_success"]) == float(metrics["eval_success"])
 
 
 def test_chunk_does_not_retrace(point):

@@ -10,6 +10,7 @@ import pytest
 import envs
 from hid_jax import losses
 from hid_jax.ppo import PPOConfig, make_train, run
+from tests.storing import StoringPointReach
 
 # Small-budget PointReach settings (episodes of 20 steps: a shorter horizon than Fetch's gamma wants).
 BASE = dict(num_envs=32, minibatch_size=128, gamma=0.98, gae_lambda=0.95, lr=1e-3, init_log_std=-1.0,
@@ -152,6 +153,20 @@ def test_same_key_same_metrics_and_seeds_differ(point):
     chex.assert_trees_all_equal(a, b)  # same seed, same device: identical metrics
     loss = np.asarray(a["train"]["policy_loss"])
     assert np.isfinite(loss).all() and not np.array_equal(loss[0], loss[1])
+
+
+def test_stored_observations_train_exactly_as_reobserved_sims(point):
+    """PCHID+PPO on an env that stores observations: the HID buffer keeps observations, not sims,
+    and training is bit for bit that of re-observing the sims."""
+    config = PPOConfig(**{**BASE, "num_envs": 8, "num_iterations": 4, "eval_every": 2},
+                       her_prob=0.8, hid="pehid", k_max=2, combine="joint")
+    keys = jax.random.split(jax.random.key(4), 2)
+    runner_a, a = run(make_train(point, config), keys)
+    runner_b, b = run(make_train(StoringPointReach(point.config), config), keys)
+    assert "sim" in runner_a.hid_buffer.data and "sim" not in runner_b.hid_buffer.data
+    assert int(runner_b.hid_buffer.size.sum()) > 0
+    chex.assert_trees_all_equal(a, b)
+    chex.assert_trees_all_equal(runner_a.policy, runner_b.policy)
 
 
 # --------------------------------------------------------------------------- learning
