@@ -105,7 +105,7 @@ def main(argv=None) -> dict:
     common.join_processes()  # several processes of one run (JAX_COORDINATOR_ADDRESS ...); else nothing
     exp = parse_config(BitFlipExperiment, PRESETS, argv, description=__doc__, prog="python -m experiments.bitflip")
     run_dir = runs.prepare_run_dir(exp.out, exp.overwrite, resume=bool(exp.resume))
-    runs.save_config(run_dir, exp)
+    runs.save_config(run_dir, exp, resume=bool(exp.resume))
     names = common.select_methods(exp.methods, METHODS, {"fig1a": FIGURES["Fig 1a: HER + inverse dynamics"]["methods"]})
     env = envs.make("BitFlip", n_bits=exp.n_bits, episode_length=exp.steps_per_episode)
     start = time.time()

@@ -345,7 +345,7 @@ def main(task: str, experiment: str, methods: Mapping[str, Method], figure_keys:
                        prog=f"python -m experiments.{experiment}")
     enable_compile_cache(exp.compile_cache)
     run_dir = runs.prepare_run_dir(exp.out, exp.overwrite, resume=bool(exp.resume))
-    runs.save_config(run_dir, exp)
+    runs.save_config(run_dir, exp, resume=bool(exp.resume))
     names = select(exp, methods, figure_keys)
     env = make_env(task, exp.batching)
     configs = {n: method_config(methods[n], exp) for n in names}

@@ -133,7 +133,7 @@ def main(argv=None) -> dict:
     common.join_processes()  # several processes of one run (JAX_COORDINATOR_ADDRESS ...); else nothing
     exp = parse_config(GridWorldExperiment, PRESETS, argv, description=__doc__, prog="python -m experiments.gridworld")
     run_dir = runs.prepare_run_dir(exp.out, exp.overwrite, resume=bool(exp.resume))
-    runs.save_config(run_dir, exp)
+    runs.save_config(run_dir, exp, resume=bool(exp.resume))
     names = common.select_methods(exp.methods, METHODS, {k: FIGURES[v]["methods"] for k, v in FIGURE_KEYS.items()})
     env = envs.make("GridWorld", size=exp.size)
     eval_states = env.evaluation_set(exp.eval_maps)

@@ -49,6 +49,7 @@ class RunDirExists(SystemExit):
 
 
 CONFIG_FILE = "config.json"
+CONFIG_BEFORE_RESUME = "config.json.before-resume"
 CHECKPOINTS = "checkpoints"
 METRICS_JSONL = "metrics.jsonl"
 METRICS_CSV = "metrics.csv"
@@ -132,10 +133,18 @@ def prepare_run_dir(out: str, overwrite: bool, resume: bool = False) -> Path:
     return path
 
 
-def save_config(run_dir: Path, config: Any) -> None:
-    """``RUN_DIR/config.json``: the experiment config, read back by ``--resume`` (primary process only)."""
+def save_config(run_dir: Path, config: Any, resume: bool = False) -> None:
+    """``RUN_DIR/config.json``: the experiment config, read back by ``--resume`` (primary process only).
+
+    With ``resume`` the file it replaces is kept as ``config.json.before-resume`` until the run
+    ends: if the resume is refused (a CheckpointError inside :func:`exit_codes`), the old
+    file comes back, so a refused resume leaves the folder as it was.
+    """
     if is_primary():
-        write_json(Path(run_dir) / CONFIG_FILE, config)
+        path = Path(run_dir) / CONFIG_FILE
+        if resume and path.exists():
+            shutil.copyfile(path, path.with_name(CONFIG_BEFORE_RESUME))
+        write_json(path, config)
 
 
 def load_config(run_dir: Path) -> Dict[str, Any]:
@@ -163,19 +172,26 @@ def safe_name(name: str) -> str:
 @contextlib.contextmanager
 def exit_codes(run_dir: Optional[Path] = None):
     """Turn a CheckpointError into exit code 2 and a stop by signal into 128 + signal, with a message
-    (naming ``--resume run_dir`` as the way to continue)."""
+    (naming ``--resume run_dir`` as the way to continue).  A CheckpointError (a refused resume)
+    also restores the config.json that :func:`save_config` replaced."""
     from hid_jax.checkpoint import CheckpointError
     from hid_jax.training import Interrupted
 
+    before = None if run_dir is None else Path(run_dir) / CONFIG_BEFORE_RESUME
     try:
         yield
     except CheckpointError as err:
+        if before is not None and is_primary() and before.exists():
+            os.replace(before, before.with_name(CONFIG_FILE))  # refused: the folder's config as it was
         print(f"error: {err}", file=sys.stderr)
         raise SystemExit(2) from err
     except Interrupted as stop:
         hint = f"; continue with --resume {run_dir}" if run_dir is not None and stop.saved else ""
         print(f"interrupted: {stop}{hint}", file=sys.stderr)
         raise SystemExit(stop.exit_code) from stop
+    finally:
+        if before is not None and is_primary():
+            before.unlink(missing_ok=True)
 
 
 def device_description() -> str:

@@ -127,11 +127,15 @@ def test_bitflip_vmapped_methods_match_separate_runs_and_resume(tmp_path):
             assert full["methods"][name][key] == pytest.approx(r[key], abs=1e-4), (name, key)
     assert (tmp_path / "full" / "checkpoints" / "HER+0.01ID_+_HER+0.10ID").is_dir()
     bitflip.main(common + ["--frames", "560", "--out", str(tmp_path / "part")])
-    # resuming with the methods grouped otherwise would restart them: refused, exit 2
+    # resuming with the methods grouped otherwise would restart them: refused, exit 2, and the
+    # folder's config.json stays as it was (a plain --resume then resumes as saved)
+    config_before = (tmp_path / "part" / "config.json").read_text()
     with pytest.raises(SystemExit) as e:
         bitflip.main(["--resume", str(tmp_path / "part"), "--frames", "1120", "--vmap-methods", "false"])
     assert e.value.code == 2
-    resumed = bitflip.main(["--resume", str(tmp_path / "part"), "--frames", "1120", "--vmap-methods", "true"])
+    assert (tmp_path / "part" / "config.json").read_text() == config_before
+    assert sorted(p.name for p in (tmp_path / "part").glob("config.json*")) == ["config.json"]
+    resumed = bitflip.main(["--resume", str(tmp_path / "part"), "--frames", "1120"])
     for name, r in full["methods"].items():
         for key in ("success_mean", "return_last100_mean", "env_steps"):
             assert resumed["methods"][name][key] == r[key], (name, key)
