@@ -70,6 +70,7 @@ class DiscreteConfig(hidlib.MethodFlags):
     hid_lr: float = 3e-4
     hid_batch_size: int = 32
     hid_buffer_size: int = 50_000  # per k slot (PCHID) / merged (PEHID)
+    hid_sampling: str = "items"  # PCHID's B_1..B_K: "items" uniform over their union, "slots" each B_k alike
     k_growth_threshold: float = 0.03
     k_growth_window: int = 100
     # --- RND TEST
@@ -98,6 +99,8 @@ class DiscreteConfig(hidlib.MethodFlags):
             bad("epsilon", "must be in [0, 1]")
         if self.vin_conv not in VIN_CONVS:
             bad("vin_conv", f"must be one of {VIN_CONVS}")
+        if self.hid_sampling not in replay.SLOT_SAMPLING:
+            bad("hid_sampling", f"must be one of {replay.SLOT_SAMPLING}")
 
 
 @struct.dataclass
@@ -265,7 +268,8 @@ def make_train(env: GoalEnv, config: DiscreteConfig, eval_states: Optional[State
         hid_loss = jnp.zeros(())
         if c.uses_hid:
             active = jnp.arange(num_slots) < (runner.schedule.k if pchid else num_slots)
-            items, valid = replay.item_buffer_sample(runner.hid_buffer, k_hid, c.hid_batch_size, active)
+            items, valid = replay.item_buffer_sample(runner.hid_buffer, k_hid, c.hid_batch_size, active,
+                                                     by=c.hid_sampling)
             hid_obs = hidlib.item_obs(env, items)
             hid_action = items["action"]
         if c.uses_rl:

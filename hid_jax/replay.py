@@ -150,15 +150,25 @@ def item_buffer_add(buf: ItemBuffer, items: Any, slot: jax.Array, mask: jax.Arra
     return ItemBuffer(data=data, insert=(buf.insert + added) % capacity, size=jnp.minimum(buf.size + added, capacity))
 
 
-def item_buffer_sample(buf: ItemBuffer, key: jax.Array, batch: int, active_slots: jax.Array) -> Tuple[Any, jax.Array]:
-    """Sample uniformly over the union of the ``active_slots`` (bool mask (num_slots,)).
+SLOT_SAMPLING = ("items", "slots")
 
+
+def item_buffer_sample(buf: ItemBuffer, key: jax.Array, batch: int, active_slots: jax.Array,
+                       by: str = "items") -> Tuple[Any, jax.Array]:
+    """Sample ``batch`` items of the ``active_slots`` (bool mask (num_slots,)).
+
+    ``by="items"``: uniformly over the union of those slots (a slot in proportion to its size);
+    ``by="slots"``: each non-empty active slot equally often, uniformly within it (PCHID's
+    rarer long-horizon buffers B_k then weigh as much as B_1).
     Returns ``(items, valid)``; ``valid`` is all-false while those slots are empty.
     """
+    if by not in SLOT_SAMPLING:
+        raise ValueError(f"item_buffer_sample: by must be one of {SLOT_SAMPLING}, got {by!r}")
     k_slot, k_idx = jax.random.split(key)
     sizes = jnp.where(active_slots, buf.size, 0)
     total = jnp.sum(sizes)
-    logits = jnp.where(sizes > 0, jnp.log(jnp.maximum(sizes, 1).astype(jnp.float32)), -jnp.inf)
+    weight = jnp.log(jnp.maximum(sizes, 1).astype(jnp.float32)) if by == "items" else jnp.zeros(sizes.shape)
+    logits = jnp.where(sizes > 0, weight, -jnp.inf)
     logits = jnp.where(total > 0, logits, 0.0)
     slot = jax.random.categorical(k_slot, logits, shape=(batch,))
     idx = jnp.floor(jax.random.uniform(k_idx, (batch,)) * jnp.maximum(buf.size[slot], 1)).astype(jnp.int32)

@@ -17,6 +17,8 @@ ALONE = dict(rl="none", epsilon=0.5)
 METHODS = {
     "DQN+HER": dict(rl="dqn", her_prob=0.8),
     "PCHID-3 interaction": dict(hid="pchid", k_max=3, test="interaction", k_growth_window=50, **ALONE),
+    "PCHID-3 ground truth, B_k alike": dict(hid="pchid", k_max=3, test="ground_truth", k_growth_window=50,
+                                            hid_sampling="slots", **ALONE),
     "PEHID-3 ground truth": dict(hid="pehid", k_max=3, test="ground_truth", **ALONE),
     "PCHID-2 RND": dict(hid="pchid", k_max=2, test="rnd", k_growth_window=20, **ALONE),
     "1-step HID": dict(hid="pchid", k_max=1, test="one_step", **ALONE),
@@ -73,7 +75,7 @@ def test_chunk_does_not_retrace(bitflip5):
     (dict(rl="ppo"), "rl"), (dict(hid="hid"), "hid"), (dict(test="oracle"), "test"),
     (dict(combine="sum"), "combine"), (dict(rl="none"), "hid"), (dict(her_prob=1.5), "her_prob"),
     (dict(rl="none", hid="pchid", her_prob=0.8), "her_prob"), (dict(k_max=0), "k_max"),
-    (dict(num_iterations=10, eval_every=3), "num_iterations"),
+    (dict(num_iterations=10, eval_every=3), "num_iterations"), (dict(hid_sampling="k"), "hid_sampling"),
 ])
 def test_bad_config_names_the_field(bitflip5, bad, field):
     with pytest.raises(ValueError, match=field):

@@ -142,9 +142,11 @@ def test_bitflip_vmapped_methods_match_separate_runs_and_resume(tmp_path):
 
 
 def test_gridworld_hid_options_reach_the_method_configs():
-    exp = gridworld.GridWorldExperiment(hid_batch_size=128, hid_lr=1e-3)
+    exp = gridworld.GridWorldExperiment(hid_batch_size=128, hid_lr=1e-3, hid_sampling="slots")
     config = gridworld.method_config("PCHID ground truth", exp)
-    assert (config.hid_batch_size, config.hid_lr) == (128, 1e-3)
+    assert (config.hid_batch_size, config.hid_lr, config.hid_sampling) == (128, 1e-3, "slots")
+    with pytest.raises(ValueError, match="--hid-sampling"):
+        gridworld.GridWorldExperiment(hid_sampling="k").validate()
     assert (config.batch_size, config.lr) == (32, 1e-3)  # DQN's own settings are untouched
 
 

@@ -235,6 +235,15 @@ def test_item_buffer_slots_and_wraparound():
     sample, _ = replay.item_buffer_sample(buf, jax.random.key(1), 2000, jnp.array([True, True, True]))
     counts = {v: int((np.asarray(sample["x"]) == v).sum()) for v in (1.0, 3.0, 11.0)}
     assert all(c > 150 for c in counts.values())  # uniform over the union: ~2000/6 each
+    # by slot: each non-empty active slot a third (slot 0 holds 4 items, slots 1 and 2 one each)
+    sample, _ = replay.item_buffer_sample(buf, jax.random.key(1), 3000, jnp.array([True, True, True]), by="slots")
+    x = np.asarray(sample["x"])
+    shares = [np.isin(x, [11.0, 2.0, 5.0, 10.0]).mean(), (x == 1.0).mean(), (x == 3.0).mean()]
+    np.testing.assert_allclose(shares, 1 / 3, atol=0.03)
+    sample, _ = replay.item_buffer_sample(buf, jax.random.key(2), 1000, jnp.array([True, False, True]), by="slots")
+    assert abs(float((np.asarray(sample["x"]) == 3.0).mean()) - 0.5) < 0.05  # inactive slot 1 never drawn
+    with pytest.raises(ValueError, match="by must be one of"):
+        replay.item_buffer_sample(buf, jax.random.key(0), 4, jnp.array([True, True, True]), by="k")
     # more than capacity at once: the last `capacity` are kept
     many = replay.item_buffer_init({"x": jnp.zeros(())}, 1, 3)
     many = replay.item_buffer_add(many, {"x": jnp.arange(5.0)}, jnp.zeros(5, jnp.int32), jnp.ones(5, bool))
