@@ -126,7 +126,7 @@ def prepare_run_dir(out: str, overwrite: bool, resume: bool = False) -> Path:
         if overwrite and path.is_dir():
             for name in (CHECKPOINTS, "methods", "tb"):
                 shutil.rmtree(path / name, ignore_errors=True)
-            for name in (METRICS_JSONL, METRICS_CSV, CONFIG_FILE, "summary.json", "curves.json"):
+            for name in (METRICS_JSONL, METRICS_CSV, CONFIG_FILE, CONFIG_BEFORE_RESUME, "summary.json", "curves.json"):
                 (path / name).unlink(missing_ok=True)
         path.mkdir(parents=True, exist_ok=True)
     parallel.barrier("hid_jax.runs.prepare_run_dir")  # the folder is ready before any process uses it
