@@ -73,8 +73,8 @@ def time_stages(task, method_name, exp, overrides, seeds, reps, lock):
              "update": ((runner, keys), lambda out: (out[0], keys)),
              "evaluate": ((runner,), None)}
     seconds = {n: timed_calls(fns[n], a, reps, lock, carry=carry, best=True)[0] for n, (a, carry) in calls.items()}
-    per_iteration = seconds["collect"] + seconds["relabel_test_store"] + seconds["update"]
-    iteration = per_iteration + seconds["evaluate"] / config.eval_every  # an evaluation ends every chunk
+    # an evaluation ends every chunk of eval_every iterations
+    iteration = seconds["collect"] + seconds["relabel_test_store"] + seconds["update"] + seconds["evaluate"] / config.eval_every
     steps = config.num_envs * fc.EPISODE_LENGTH * seeds
     return {"task": task, "method": method_name, "overrides": overrides, "seeds": seeds,
             "num_envs": config.num_envs, "updates_per_iteration": config.updates_per_iteration,
@@ -119,8 +119,8 @@ def main():
     exp.validate()
     rows = []
     variants = ([] if a.no_base else [{}]) + parse_groups(a.variants)
+    timer = time_stages if a.stages else time_chunk
     for overrides in variants:
-        timer = time_stages if a.stages else time_chunk
         rows.append(timer(a.task, a.method, exp, overrides, a.seeds, a.reps, a.gpu_lock))
         print(json.dumps(rows[-1]), flush=True)
         Path(a.out).write_text(json.dumps({"device": runs.device_description(), "jax": jax.__version__,

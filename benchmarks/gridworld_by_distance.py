@@ -29,13 +29,16 @@ from hid_jax.rollout import first_success_step
 from hid_jax.training import run
 
 
-def success_by_distance(distance: np.ndarray, success: np.ndarray) -> dict:
-    """{n: (maps, success rate over seeds and maps)} for each optimal distance n; ``success`` (seeds, maps)."""
-    out = {}
-    for n in np.unique(distance):
-        rows = distance == n
-        out[int(n)] = {"maps": int(rows.sum()), "success": float(success[:, rows].mean())}
-    return out
+def success_by_distance(distance: np.ndarray, success: np.ndarray, buckets=None) -> dict:
+    """{n: {maps, success}} for each optimal distance n (``success`` (seeds, maps): the rate over
+    seeds and maps), or, with ``buckets`` ((lo, hi) pairs, inclusive), for each non-empty
+    bucket, keyed "lo-hi" ("lo-max" for hi >= 10,000)."""
+    if buckets is None:
+        groups = {int(n): distance == n for n in np.unique(distance)}
+    else:
+        groups = {f"{lo}-{hi if hi < 10_000 else 'max'}": (distance >= lo) & (distance <= hi) for lo, hi in buckets}
+    return {name: {"maps": int(rows.sum()), "success": float(success[:, rows].mean())}
+            for name, rows in groups.items() if rows.any()}
 
 
 def main(argv=None):

@@ -24,7 +24,8 @@ import numpy as np
 import optax
 
 import envs
-from envs.gridworld import ACTION_DELTAS, UNREACHABLE, bfs_distances
+from benchmarks.gridworld_by_distance import success_by_distance
+from envs.gridworld import UNREACHABLE, bfs_distances, neighbour_values
 from hid_jax import runs
 from hid_jax.networks import VIN
 from hid_jax.rollout import first_success_step
@@ -32,10 +33,9 @@ from hid_jax.rollout import first_success_step
 BUCKETS = ((1, 3), (4, 5), (6, 8), (9, 12), (13, 10_000))
 
 
-def optimal_labels(dist: jax.Array, size: int):
+def optimal_labels(dist: jax.Array):
     """Per cell: the action to the neighbour of least distance, and whether it gets closer."""
-    pad = jnp.pad(dist, 1, constant_values=UNREACHABLE)
-    nb = jnp.stack([pad[1 + dr:1 + dr + size, 1 + dc:1 + dc + size] for dr, dc in ACTION_DELTAS.tolist()], -1)
+    nb = neighbour_values(dist)
     return jnp.argmin(nb, -1), nb.min(-1) < dist
 
 
@@ -53,7 +53,7 @@ def main(argv=None):
     states = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.key(1), a.maps))
     goal, image = states.sim.goal, states.obs["observation"]
     dist = jax.jit(jax.vmap(bfs_distances))(states.sim.obstacles, goal)
-    labels, closer = jax.jit(jax.vmap(lambda d: optimal_labels(d, a.size)))(dist)
+    labels, closer = jax.jit(jax.vmap(optimal_labels))(dist)
     cells = np.argwhere(np.asarray(closer & (dist > 0) & (dist <= a.max_distance)))  # (N, 3): map, row, col
     net = VIN(num_outputs=8)
     params = net.init(jax.random.key(0), jax.tree.map(lambda x: x[:1], states.obs))
@@ -83,8 +83,7 @@ def main(argv=None):
     first = first_success_step(env, greedy, params, jax.random.key(0), ev, int(budget.max()))
     success = np.asarray(first <= budget)
     n = np.asarray(jax.vmap(env.optimal_steps)(ev))
-    by = {f"{lo}-{hi if hi < 10_000 else 'max'}": {"maps": int(sel.sum()), "success": float(success[sel].mean())}
-          for lo, hi in BUCKETS for sel in [(n >= lo) & (n <= hi)] if sel.any()}
+    by = success_by_distance(n, success[None].astype(np.float64), BUCKETS)
     result = {"device": runs.device_description(), "jax": jax.__version__, "date": time.strftime("%Y-%m-%d"),
               "args": vars(a), "pairs": int(len(cells)), "losses": losses, "eval_success": float(success.mean()),
               "by_distance": by, "train_s": round(time.time() - start, 1)}

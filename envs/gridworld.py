@@ -79,14 +79,17 @@ class GridWorldSim:
     goal: jax.Array  # (2,) int32
 
 
-def _shift_min(d: jax.Array) -> jax.Array:
-    """Min over the 8 neighbours of every cell (outside the grid counts as UNREACHABLE)."""
+def neighbour_values(d: jax.Array) -> jax.Array:
+    """(H, W, 8): the value of ``d`` at each action's destination cell, in ACTION_DELTAS order
+    (outside the grid counts as UNREACHABLE).  On a distance map, its argmin is an optimal action."""
     h, w = d.shape
     padded = jnp.pad(d, 1, constant_values=UNREACHABLE)
-    best = jnp.full_like(d, UNREACHABLE)
-    for dr, dc in ACTION_DELTAS.tolist():
-        best = jnp.minimum(best, padded[1 + dr : 1 + dr + h, 1 + dc : 1 + dc + w])
-    return best
+    return jnp.stack([padded[1 + dr : 1 + dr + h, 1 + dc : 1 + dc + w] for dr, dc in ACTION_DELTAS.tolist()], -1)
+
+
+def _shift_min(d: jax.Array) -> jax.Array:
+    """Min over the 8 neighbours of every cell (outside the grid counts as UNREACHABLE)."""
+    return jnp.min(neighbour_values(d), axis=-1)
 
 
 def bfs_distances(obstacles: jax.Array, target: jax.Array) -> jax.Array:

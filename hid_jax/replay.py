@@ -126,8 +126,8 @@ class ItemBuffer:
 def item_buffer_init(example_item: Any, num_slots: int, capacity: int) -> ItemBuffer:
     """Empty ``num_slots`` ring buffers of ``capacity`` items shaped like ``example_item`` (no batch
     axis; arrays or ``jax.ShapeDtypeStruct`` leaves)."""
-    data = jax.tree.map(lambda x: jnp.zeros((num_slots, capacity) + x.shape, x.dtype),
-                        jax.tree.map(lambda x: x if hasattr(x, "dtype") else jnp.asarray(x), example_item))
+    spec = lambda x: x if hasattr(x, "dtype") else jnp.asarray(x)  # Python scalars too
+    data = jax.tree.map(lambda x: jnp.zeros((num_slots, capacity) + spec(x).shape, spec(x).dtype), example_item)
     zeros = jnp.zeros((num_slots,), jnp.int32)
     return ItemBuffer(data=data, insert=zeros, size=zeros)
 
