@@ -221,21 +221,13 @@ def make_train(env: GoalEnv, config: DiscreteConfig, eval_states: Optional[State
 
     # ---------------------------------------------------------------- relabel + TEST
     def relabel_and_test(runner: Runner, episodes, key):
-        k_active = runner.schedule.k
-        cands = hidlib.make_candidates(env, episodes, c.k_max, k_active)
-        if c.test == "interaction":
-            passed = hidlib.interaction_test(env, greedy_hid, (runner.q_params, runner.hid_params), key, cands,
-                                             c.k_max, c.test_fraction)
-        elif c.test == "rnd":
-            obs = hidlib.candidate_obs(env, cands)
-            novelty = hidlib.rnd_novelty(embed.apply, runner.rnd_target, runner.rnd_params, obs)
-            passed = hidlib.rnd_test(novelty, cands, c.rnd_threshold)
-        elif c.test == "ground_truth":
-            passed = hidlib.ground_truth_test(env, cands)
-        else:
-            passed = hidlib.one_step_test(cands)
-        return hidlib.store_accepted(env, runner.hid_buffer, cands, passed, c.k_max, slot_per_k=pchid,
-                                     tested_fraction=c.test_fraction if c.test == "interaction" else None)
+        novelty = None
+        if c.test == "rnd":
+            novelty = lambda obs: hidlib.rnd_novelty(embed.apply, runner.rnd_target, runner.rnd_params, obs)
+        return hidlib.relabel_test_store(env, runner.hid_buffer, episodes, runner.schedule.k, key, test=c.test,
+                                         k_max=c.k_max, slot_per_k=pchid, greedy=greedy_hid,
+                                         params=(runner.q_params, runner.hid_params), test_fraction=c.test_fraction,
+                                         novelty=novelty, rnd_threshold=c.rnd_threshold)
 
     # ---------------------------------------------------------------- one gradient step
     def q_loss_fn(q_params, runner: Runner, batch: replay.Transitions, hid_obs, hid_action, hid_valid):

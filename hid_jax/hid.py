@@ -281,6 +281,36 @@ def store_accepted(env: GoalEnv, buffer: replay.ItemBuffer, cands: Candidates, p
     return replay.item_buffer_add(buffer, items, slot, accepted), metrics
 
 
+def relabel_test_store(env: GoalEnv, buffer: replay.ItemBuffer, episodes: Episodes, k_active: jax.Array,
+                       key: jax.Array, *, test: str, k_max: int, slot_per_k: bool,
+                       greedy: Optional[Policy] = None, params: Any = None, test_fraction: float = 1.0,
+                       novelty: Optional[Callable[[Dict[str, jax.Array]], jax.Array]] = None,
+                       rnd_threshold: float = 0.0) -> Tuple[replay.ItemBuffer, Dict[str, jax.Array]]:
+    """One iteration's HID data, as every trainer makes it: the k-step candidates of ``episodes``
+    (k <= ``k_active``), ``test`` on them, the accepted ones into ``buffer`` (:func:`store_accepted`).
+
+    ``greedy`` / ``params``: the policy the Interaction TEST rolls; ``novelty``: the RND TEST's
+    per-row novelty of candidate observations (:func:`rnd_novelty` with its nets bound).
+    """
+    cands = make_candidates(env, episodes, k_max, k_active)
+    if test == "interaction":
+        if greedy is None:
+            raise ValueError("relabel_test_store: test='interaction' needs the greedy policy to roll")
+        passed = interaction_test(env, greedy, params, key, cands, k_max, test_fraction)
+    elif test == "rnd":
+        if novelty is None:
+            raise ValueError("relabel_test_store: test='rnd' needs novelty (the RND nets)")
+        passed = rnd_test(novelty(candidate_obs(env, cands)), cands, rnd_threshold)
+    elif test == "ground_truth":
+        passed = ground_truth_test(env, cands)
+    elif test == "one_step":
+        passed = one_step_test(cands)
+    else:
+        raise ValueError(f"relabel_test_store: unknown test {test!r}, expected one of {TESTS}")
+    return store_accepted(env, buffer, cands, passed, k_max, slot_per_k,
+                          tested_fraction=test_fraction if test == "interaction" else None)
+
+
 # --------------------------------------------------------------------------- PCHID's K
 @struct.dataclass
 class KSchedule:

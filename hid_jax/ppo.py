@@ -346,16 +346,9 @@ def make_train(env: GoalEnv, config: PPOConfig, eval_key: Optional[jax.Array] = 
         return runner.replace(obs_norm=obs_norm, goal_norm=normalizer_update(runner.goal_norm, goals, mask))
 
     def relabel_and_test(runner: Runner, episodes, key):
-        cands = hidlib.make_candidates(env, episodes, c.k_max, runner.schedule.k)
-        if c.test == "interaction":
-            passed = hidlib.interaction_test(env, hid_policy, bundle_of(runner), key, cands, c.k_max,
-                                             c.test_fraction)
-        elif c.test == "ground_truth":
-            passed = hidlib.ground_truth_test(env, cands)
-        else:
-            passed = hidlib.one_step_test(cands)
-        return hidlib.store_accepted(env, runner.hid_buffer, cands, passed, c.k_max, slot_per_k=pchid,
-                                     tested_fraction=c.test_fraction if c.test == "interaction" else None)
+        return hidlib.relabel_test_store(env, runner.hid_buffer, episodes, runner.schedule.k, key, test=c.test,
+                                         k_max=c.k_max, slot_per_k=pchid, greedy=hid_policy,
+                                         params=bundle_of(runner), test_fraction=c.test_fraction)
 
     # ---------------------------------------------------------------- the PPO batch
     def ppo_batch(runner: Runner, episodes, key) -> Dict[str, jax.Array]:

@@ -93,6 +93,21 @@ JOBS
         | tee /tmp/gridworld_sweep.log
       cp /tmp/gridworld_sweep.log /tmp/gridworld/ 2>/dev/null
       tar czf "$out/gridworld_sweep.tgz" --exclude=checkpoints -C /tmp gridworld ;;
+    gridworld_race)
+      # GridWorld paper runs side by side, one per GRIDWORLD_RUNS line "name|methods|options" (e.g.
+      # the same method under several options); each to the end or GRIDWORLD_LIMIT. Run folders
+      # (summary.json, curves, plots) and logs come back in one tarball.
+      mkdir -p /tmp/gridworld_race
+      while IFS='|' read -r name methods opts; do
+        [ -z "$name" ] && continue
+        ( XLA_PYTHON_CLIENT_PREALLOCATE=false timeout -k 20 "${GRIDWORLD_LIMIT:-540}" python3 -m experiments.gridworld \
+            --preset paper --methods "$methods" $opts --parallel-methods 14 --checkpoint-every 1000 --overwrite true \
+            --out "/tmp/gridworld_race/$name" 2>&1 | grep --line-buffered -v -i -E "warning|warp" \
+            > "/tmp/gridworld_race/$name.log"; echo "rc=${PIPESTATUS[0]}" >> "/tmp/gridworld_race/$name.log" ) &
+      done <<< "${GRIDWORLD_RUNS:?name|methods|options lines}"
+      wait
+      for f in /tmp/gridworld_race/*.log; do echo "--- $f"; tail -6 "$f"; done
+      tar czf "$out/gridworld_race.tgz" --exclude=checkpoints -C /tmp gridworld_race ;;
     fetch_train|fetch_parts)
       # FetchPush PEHID (+DDPG+HER, joint): fetch_train runs it to the end (time to 0.9 in its
       # summary); fetch_parts times each stage of an iteration (benchmarks/fetch_train_speed.py --stages).

@@ -109,6 +109,31 @@ def test_tests_on_a_detour(grid):
         assert bool(hidlib.one_step_test(cands)[row]) is False
 
 
+def test_relabel_test_store_keeps_what_each_test_accepts(grid):
+    # Path E, E, S from (1, 1) visits (1, 2), (1, 3), (2, 3).  From s_0 the first two are 1 and 2
+    # moves away (k-step), (2, 3) is 2 moves away, not 3; from s_1, (2, 3) is one diagonal move.
+    start = open_room(grid, (1, 1), (6, 6))
+    eps = _roll_actions(grid, jax.tree.map(lambda x: x[None], start), [E, E, S])
+    buf0 = replay.item_buffer_init(hidlib.hid_item_shapes(grid, eps), num_slots=3, capacity=16)
+    store = lambda test, **kw: hidlib.relabel_test_store(grid, buf0, eps, jnp.int32(3), jax.random.key(0), test=test,
+                                                         k_max=3, slot_per_k=True, **kw)
+    expected = {"ground_truth": [3, 1, 0], "one_step": [3, 0, 0]}  # accepted per k
+    for test, per_k in expected.items():
+        buf, metrics = store(test)
+        np.testing.assert_array_equal(np.asarray(metrics["accepted_per_k"]), per_k)
+        np.testing.assert_array_equal(np.asarray(buf.size), per_k)
+    # The Interaction TEST with an optimal policy accepts what ground truth does.
+    buf, metrics = store("interaction", greedy=oracle_policy(grid))
+    np.testing.assert_array_equal(np.asarray(metrics["accepted_per_k"]), expected["ground_truth"])
+    assert float(metrics["test_accuracy"]) == 1.0
+    with pytest.raises(ValueError, match="needs the greedy policy"):
+        store("interaction")
+    with pytest.raises(ValueError, match="needs novelty"):
+        store("rnd")
+    with pytest.raises(ValueError, match="unknown test"):
+        store("oracle")
+
+
 def test_interaction_with_optimal_policy_equals_ground_truth(grid):
     """Property: with an optimal policy, Interaction == ground truth on random episodes and maps."""
     k_max = 4
