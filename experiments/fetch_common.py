@@ -34,7 +34,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from experiments import common
-from hid_jax import runs, training
+from hid_jax import replay, runs, training
 from hid_jax.cli import field, parse_config
 
 EPISODE_LENGTH = 50  # every Fetch task (gymnasium-robotics' max_episode_steps)
@@ -142,6 +142,8 @@ class FetchExperiment(common.ExperimentConfig):
     k_max: int = field(3, "largest k of the k-step HID pairs (PEHID: fixed; PCHID: the cap of K)")
     test_fraction: float = field(1.0, "share of each k's pairs the Interaction TEST rolls, those that can pass "
                                       "first (1 = all; on Fetch most pairs are trivial, so 0.25 is usually exact)")
+    hid_sampling: str = field("items", "PCHID's buffers B_1..B_K: 'items' samples their union uniformly, "
+                                       "'slots' each B_k equally often (PEHID has one buffer)")
     hid_weight: float = field(1.0, "weight of the HID loss in the joint methods")
     batching: str = field("auto", "how a batch of envs is stepped: vmap, sequential (lax.map; fast to compile "
                                   "on a CPU) or auto (sequential on a CPU backend, vmap elsewhere)")
@@ -162,6 +164,8 @@ class FetchExperiment(common.ExperimentConfig):
             raise ValueError(f"--eval-episodes must be >= 100 (Plappert et al.), got {self.eval_episodes}")
         if not 0.0 < self.test_fraction <= 1.0:
             raise ValueError(f"--test-fraction must be in (0, 1], got {self.test_fraction}")
+        if self.hid_sampling not in replay.SLOT_SAMPLING:
+            raise ValueError(f"--hid-sampling must be one of {replay.SLOT_SAMPLING}, got {self.hid_sampling!r}")
         if self.hid_weight < 0:
             raise ValueError(f"--hid-weight must be >= 0, got {self.hid_weight}")
         if self.replay_transitions < 0:
@@ -198,7 +202,7 @@ def method_config(method: Method, exp: FetchExperiment) -> Any:
                       target_update_every=exp.target_update_every, replay_transitions=exp.replay_transitions or exp.steps)
     values.update(method.overrides)
     if values.get("hid", "none") != "none":
-        values.update(k_max=exp.k_max, test_fraction=exp.test_fraction)
+        values.update(k_max=exp.k_max, test_fraction=exp.test_fraction, hid_sampling=exp.hid_sampling)
         if values.get("rl") != "none" and values.get("combine", "joint") == "joint":
             values["hid_weight"] = exp.hid_weight
     names = {f.name for f in dataclasses.fields(cls)}

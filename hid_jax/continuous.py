@@ -111,6 +111,7 @@ class ContinuousConfig(MethodFlags):
     hid_lr: float = 1e-3
     hid_batch_size: int = 256
     hid_buffer_size: int = 100_000  # per k slot (PCHID) / merged (PEHID)
+    hid_sampling: str = "items"  # PCHID's B_1..B_K: "items" uniform over their union, "slots" each B_k alike
     k_growth_threshold: float = 0.03
     k_growth_window: int = 100
     # --- networks
@@ -393,7 +394,8 @@ def make_train(env: GoalEnv, config: ContinuousConfig, eval_key: Optional[jax.Ar
         hid_loss = jnp.zeros(())
         if c.uses_hid:
             active = jnp.arange(num_slots) < (runner.schedule.k if pchid else num_slots)
-            items, valid = replay.item_buffer_sample(runner.hid_buffer, k_hid, c.hid_batch_size, active)
+            items, valid = replay.item_buffer_sample(runner.hid_buffer, k_hid, c.hid_batch_size, active,
+                                                     by=c.hid_sampling)
             hid_x = feats(hidlib.item_obs(env, items))
             hid_u = to_unit(rows(items["action"]))
         if c.uses_rl:

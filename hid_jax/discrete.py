@@ -99,8 +99,6 @@ class DiscreteConfig(hidlib.MethodFlags):
             bad("epsilon", "must be in [0, 1]")
         if self.vin_conv not in VIN_CONVS:
             bad("vin_conv", f"must be one of {VIN_CONVS}")
-        if self.hid_sampling not in replay.SLOT_SAMPLING:
-            bad("hid_sampling", f"must be one of {replay.SLOT_SAMPLING}")
 
 
 @struct.dataclass

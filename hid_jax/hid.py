@@ -71,6 +71,8 @@ class MethodFlags:
             bad("test_fraction", "must be in (0, 1] (the share of each k's pairs the Interaction TEST rolls)")
         if self.rl == "none" and self.her_prob > 0:
             bad("her_prob", f"needs {her_needs}")
+        if self.hid_sampling not in replay.SLOT_SAMPLING:
+            bad("hid_sampling", f"must be one of {replay.SLOT_SAMPLING}")
 
     def checked_action_space(self, env: GoalEnv, space_type: type, trainer: str):
         """Validate the config against ``env`` for ``make_train`` of ``trainer``; the action space.

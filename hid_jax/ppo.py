@@ -137,6 +137,7 @@ class PPOConfig(MethodFlags):
     hid_lr: float = 3e-4
     hid_batch_size: int = 256
     hid_buffer_size: int = 100_000  # per k slot (PCHID) / merged (PEHID)
+    hid_sampling: str = "items"  # PCHID's B_1..B_K: "items" uniform over their union, "slots" each B_k alike
     k_growth_threshold: float = 0.03
     k_growth_window: int = 100
     # --- networks
@@ -420,7 +421,7 @@ def make_train(env: GoalEnv, config: PPOConfig, eval_key: Optional[jax.Array] = 
 
     def hid_step(runner: Runner, key):
         active = jnp.arange(num_slots) < (runner.schedule.k if pchid else num_slots)
-        items, valid = replay.item_buffer_sample(runner.hid_buffer, key, c.hid_batch_size, active)
+        items, valid = replay.item_buffer_sample(runner.hid_buffer, key, c.hid_batch_size, active, by=c.hid_sampling)
         x = features(runner.obs_norm, runner.goal_norm, hidlib.item_obs(env, items))
         u = to_unit(jnp.clip(items["action"], space.low, space.high))  # the executed action
         params = runner.policy["actor"] if c.shared_network else runner.hid_params

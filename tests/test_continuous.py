@@ -275,6 +275,7 @@ def test_chunk_does_not_retrace(point):
     (dict(hid="pehid", combine="average", hid_weight=2.0), "hid_weight"), (dict(noise_eps=-0.1), "noise_eps"),
     (dict(batch_size=0), "batch_size"), (dict(hidden=()), "hidden"), (dict(actor_lr=0.0), "actor_lr"),
     (dict(target_update_every=0), "target_update_every"), (dict(hid="pehid", test_fraction=0.0), "test_fraction"),
+    (dict(hid="pchid", hid_sampling="k"), "hid_sampling"),
 ])
 def test_bad_config_names_the_field(point, bad, field):
     with pytest.raises(ValueError, match=field):

@@ -41,6 +41,7 @@ def test_help_lists_every_option_and_the_backend_default(script, capsys):
     (["--methods", "nonsense"], "nonsense"),
     (["--seeds", "x"], "--seeds"),
     (["--hid-weight", "-1"], "--hid-weight"),
+    (["--hid-sampling", "k"], "--hid-sampling"),
 ])
 def test_bad_values_exit_2_naming_the_option(argv, word, capsys, tmp_path):
     with pytest.raises(SystemExit) as e:
@@ -87,6 +88,8 @@ def test_method_choices():
     assert (alone.rl, alone.k_max, alone.her_prob) == ("none", 5, 0.0)
     ddpg = fc.method_config(fc.TABLE1_METHODS["DDPG"], fc.FetchExperiment())
     assert (ddpg.her_prob, ddpg.hid, ddpg.replay_transitions) == (0.0, "none", fc.PAPER_STEPS)
+    pchid = fc.method_config(fc.REACH_METHODS["PCHID"], fetch_reach.ReachExperiment(hid_sampling="slots"))
+    assert (pchid.hid, pchid.hid_sampling) == ("pchid", "slots")
     assert set(fc.TABLE1) <= set(fc.TABLE1_METHODS) and set(fc.REACH_FIG4 + fc.REACH_FIG5C) <= set(fc.REACH_METHODS)
 
 

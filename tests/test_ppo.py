@@ -109,6 +109,7 @@ def test_value_loss_gaussian_and_advantage_normalisation_by_hand():
     (dict(clip_eps=0.0), "clip_eps"), (dict(lr=0.0), "lr"), (dict(hid_lr=-1.0), "hid_lr"), (dict(dual_clip=0.5), "dual_clip"),
     (dict(hid="pehid", combine="average", hid_weight=2.0), "hid_weight"), (dict(ent_coef=-0.1), "ent_coef"),
     (dict(success_reward=float("nan")), "success_reward"), (dict(hidden=()), "hidden"), (dict(num_envs=True), "num_envs"),
+    (dict(hid="pchid", hid_sampling="k"), "hid_sampling"),
 ])
 def test_bad_config_names_the_field(point, bad, field):
     with pytest.raises(ValueError, match=field):
