@@ -10,6 +10,11 @@ scored as ``experiments.gridworld`` scores it (the 1000 evaluation maps, 2n + 1 
 optimal distance.  ``--max-distance 5`` gives the VIN only what PCHID-5's ground-truth buffers
 could hold (goals at most 5 moves away) but on every such cell, which bounds what the
 architecture can do with that horizon.
+
+``--data random_walk`` trains instead on what HID would get from one random-action episode per
+map: its ground-truth k-step pairs (s_t, m(s_{t+k})) -> a_t for k <= ``--max-distance``, the goal
+being wherever the walk went.  Set beside the optimal-label run on as many maps, it tells whether
+the data a trajectory yields, rather than the learner, limits PCHID with the ground-truth TEST.
 """
 
 from __future__ import annotations
@@ -26,9 +31,10 @@ import optax
 import envs
 from benchmarks.gridworld_by_distance import success_by_distance
 from envs.gridworld import UNREACHABLE, bfs_distances, neighbour_values
+from hid_jax import hid as hidlib
 from hid_jax import runs
 from hid_jax.networks import VIN
-from hid_jax.rollout import first_success_step
+from hid_jax.rollout import collect_episodes, first_success_step
 
 BUCKETS = ((1, 3), (4, 5), (6, 8), (9, 12), (13, 10_000))
 
@@ -39,6 +45,19 @@ def optimal_labels(dist: jax.Array):
     return jnp.argmin(nb, -1), nb.min(-1) < dist
 
 
+def random_walk_pairs(env, maps: int, max_distance: int, key: jax.Array):
+    """The ground-truth k-step HID items (k <= ``max_distance``) of one random-action episode on each
+    of ``maps`` fresh maps, as PCHID's buffers would keep them; and the count per k."""
+    n_act = env.spec.action_space.n
+    walk = lambda params, obs, k: jax.random.randint(k, obs["position"].shape[:1], 0, n_act)
+    episodes = jax.jit(lambda k: collect_episodes(env, walk, None, k, maps))(key)
+    cands = hidlib.make_candidates(env, episodes, max_distance, jnp.int32(max_distance))
+    keep = np.flatnonzero(np.asarray(hidlib.ground_truth_test(env, cands) & cands.valid & ~cands.trivial))
+    items = jax.tree.map(lambda x: x[keep], hidlib.hid_items(cands))
+    per_k = np.bincount(np.asarray(items["k"]), minlength=max_distance + 1)[1:]
+    return items, [int(c) for c in per_k]
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--size", type=int, default=16)
@@ -47,6 +66,9 @@ def main(argv=None):
     p.add_argument("--batch", type=int, default=128)
     p.add_argument("--lr", type=float, default=1e-3)
     p.add_argument("--max-distance", type=int, default=UNREACHABLE - 1)
+    p.add_argument("--data", choices=("optimal", "random_walk"), default="optimal",
+                   help="optimal: every cell within --max-distance, BFS labels; random_walk: HID's ground-truth "
+                        "pairs of one random episode per map")
     p.add_argument("--out", default="vin_supervised.json")
     a = p.parse_args(argv)
     env = envs.make("GridWorld", size=a.size)
@@ -55,16 +77,28 @@ def main(argv=None):
     dist = jax.jit(jax.vmap(bfs_distances))(states.sim.obstacles, goal)
     labels, closer = jax.jit(jax.vmap(optimal_labels))(dist)
     cells = np.argwhere(np.asarray(closer & (dist > 0) & (dist <= a.max_distance)))  # (N, 3): map, row, col
+    per_k = None
+    if a.data == "random_walk":
+        if a.max_distance >= UNREACHABLE - 1:
+            raise SystemExit("--data random_walk needs --max-distance (the largest k of the pairs)")
+        items, per_k = random_walk_pairs(env, a.maps, a.max_distance, jax.random.key(2))
+        print(f"random-walk pairs per k: {per_k}", flush=True)
     net = VIN(num_outputs=8)
     params = net.init(jax.random.key(0), jax.tree.map(lambda x: x[:1], states.obs))
     tx = optax.adam(a.lr)
     opt = tx.init(params)
 
-    @jax.jit
-    def step(params, opt, idx):
+    def batch_of(idx):
+        if a.data == "random_walk":
+            rows = jax.tree.map(lambda x: x[idx], items)
+            return hidlib.item_obs(env, rows), rows["action"]
         m, rc = idx[:, 0], idx[:, 1:].astype(jnp.int32)
         obs = {"observation": image[m], "position": rc, "desired_goal": goal[m], "achieved_goal": rc}
-        y = labels[m, rc[:, 0], rc[:, 1]]
+        return obs, labels[m, rc[:, 0], rc[:, 1]]
+
+    @jax.jit
+    def step(params, opt, idx):
+        obs, y = batch_of(idx)
         loss_fn = lambda p: optax.softmax_cross_entropy_with_integer_labels(net.apply(p, obs), y).mean()
         loss, grads = jax.value_and_grad(loss_fn)(params)
         updates, opt = tx.update(grads, opt, params)
@@ -72,8 +106,10 @@ def main(argv=None):
 
     rng = np.random.default_rng(0)
     start, losses = time.time(), []
+    n_rows = len(cells) if per_k is None else sum(per_k)
+    draw = (lambda: cells[rng.integers(0, n_rows, a.batch)]) if per_k is None else (lambda: rng.integers(0, n_rows, a.batch))
     for i in range(a.steps):
-        params, opt, loss = step(params, opt, jnp.asarray(cells[rng.integers(0, len(cells), a.batch)]))
+        params, opt, loss = step(params, opt, jnp.asarray(draw()))
         if i % 500 == 0 or i == a.steps - 1:
             losses.append((i, float(loss)))
             print(f"step {i}  loss {float(loss):.3f}  {time.time() - start:.0f} s", flush=True)
@@ -85,9 +121,9 @@ def main(argv=None):
     n = np.asarray(jax.vmap(env.optimal_steps)(ev))
     by = success_by_distance(n, success[None].astype(np.float64), BUCKETS)
     result = {"device": runs.device_description(), "jax": jax.__version__, "date": time.strftime("%Y-%m-%d"),
-              "args": vars(a), "pairs": int(len(cells)), "losses": losses, "eval_success": float(success.mean()),
+              "args": vars(a), "pairs": int(n_rows), "pairs_per_k": per_k, "losses": losses, "eval_success": float(success.mean()),
               "by_distance": by, "train_s": round(time.time() - start, 1)}
-    print(f"pairs {len(cells)}  eval success {success.mean():.3f}")
+    print(f"pairs {n_rows}  eval success {success.mean():.3f}")
     for k, v in by.items():
         print(f"  n {k}: maps {v['maps']}  success {v['success']:.3f}")
     with open(a.out, "w") as f:

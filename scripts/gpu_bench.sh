@@ -121,8 +121,10 @@ JOBS
         # One process: the trainer's stages, compiled side by side, then each timed alone (the
         # four-process variant split queued its timings behind every compile and ran out of time).
         kv=$(python3 -c "import sys;a=sys.argv[1].split();print(';'.join(a[i][2:].replace('-','_')+'='+a[i+1] for i in range(0,len(a),2)))" "$opts")
+        # FETCH_GPU_LOCK: a flock file that another job on this GPU holds while it runs (flock(1)); the
+        # stage timings wait for it, so that job can use the GPU during this one's compile.
         lim "${FETCH_LIMIT:-540}" python3 -m benchmarks.fetch_train_speed --task FetchPush --method PEHID --stages \
-          --options "$kv" --out "$out/fetch_train_parts.json"
+          --options "$kv" ${FETCH_GPU_LOCK:+--gpu-lock "$FETCH_GPU_LOCK"} --out "$out/fetch_train_parts.json"
       fi ;;
     fetch_check)
       # Issue-4 checks that fit a short call (~5 min on one H100, FETCH_CHECK_LIMIT): the GPU gain
