@@ -15,6 +15,11 @@ architecture can do with that horizon.
 map: its ground-truth k-step pairs (s_t, m(s_{t+k})) -> a_t for k <= ``--max-distance``, the goal
 being wherever the walk went.  Set beside the optimal-label run on as many maps, it tells whether
 the data a trajectory yields, rather than the learner, limits PCHID with the ground-truth TEST.
+
+``--data buffer --run DIR`` trains instead, offline and from scratch, on the HID buffers that a
+GridWorld run (``experiments.gridworld``'s run folder, its last checkpoint) ended with, one seed's
+(``--seed-index``) over every slot B_1..B_K: the same pairs the online learner had, in one
+offline schedule.  ``--maps`` is then ignored.
 """
 
 from __future__ import annotations
@@ -58,6 +63,43 @@ def random_walk_pairs(env, maps: int, max_distance: int, key: jax.Array):
     return items, [int(c) for c in per_k]
 
 
+def run_buffer_items(run_dir: str, method: str, seed_index: int, size: int):
+    """The HID items of one seed's buffers at the last checkpoint of a GridWorld run folder."""
+    from pathlib import Path
+
+    import orbax.checkpoint as ocp
+
+    from experiments import gridworld
+    from hid_jax import checkpoint
+    from hid_jax.discrete import make_train
+
+    saved = json.loads((Path(run_dir) / "config.json").read_text())
+    exp = gridworld.GridWorldExperiment(**{f: saved[f] for f in saved if f in gridworld.GridWorldExperiment.__dataclass_fields__})
+    if exp.size != size:
+        raise SystemExit(f"--size {size}, but {run_dir} trained on {exp.size}x{exp.size} maps")
+    if not 0 <= seed_index < exp.seeds:
+        raise SystemExit(f"--seed-index {seed_index}: {run_dir} has seeds 0..{exp.seeds - 1}")
+    folder = Path(run_dir) / "checkpoints" / method.replace(" ", "_")
+    step = checkpoint.latest_step(folder)
+    if step is None:
+        raise SystemExit(f"no complete checkpoint in {folder}")
+    env = envs.make("GridWorld", size=exp.size)
+    trainer = make_train(env, gridworld.method_config(method, exp))
+    keys = jax.random.split(jax.random.key(exp.seed), exp.seeds)
+    abstract = jax.eval_shape(jax.vmap(trainer.init), keys)
+    state = ocp.PyTreeCheckpointer().restore(str(folder / str(step) / "state"))["runner"]
+    leaves, treedef = jax.tree_util.tree_flatten(abstract)
+    if len(state) != len(leaves):
+        raise SystemExit(f"{folder}/{step} holds {len(state)} runner leaves, this checkout's runner has {len(leaves)}")
+    runner = jax.tree_util.tree_unflatten(treedef, [state[name] for name in sorted(state)])
+    buf = runner.hid_buffer
+    rows = [(slot, i) for slot in range(buf.size.shape[1]) for i in range(int(buf.size[seed_index, slot]))]
+    slot, idx = (np.array(x) for x in zip(*rows))
+    items = jax.tree.map(lambda d: jnp.asarray(np.asarray(d)[seed_index, slot, idx]), buf.data)
+    per_k = np.bincount(np.asarray(items["k"]), minlength=buf.size.shape[1] + 1)[1:]
+    return items, [int(c) for c in per_k]
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--size", type=int, default=16)
@@ -66,9 +108,12 @@ def main(argv=None):
     p.add_argument("--batch", type=int, default=128)
     p.add_argument("--lr", type=float, default=1e-3)
     p.add_argument("--max-distance", type=int, default=UNREACHABLE - 1)
-    p.add_argument("--data", choices=("optimal", "random_walk"), default="optimal",
+    p.add_argument("--data", choices=("optimal", "random_walk", "buffer"), default="optimal",
                    help="optimal: every cell within --max-distance, BFS labels; random_walk: HID's ground-truth "
-                        "pairs of one random episode per map")
+                        "pairs of one random episode per map; buffer: a GridWorld run's final HID buffers")
+    p.add_argument("--run", default="", help="--data buffer: the GridWorld run folder")
+    p.add_argument("--method", default="PCHID ground truth", help="--data buffer: the method in that run")
+    p.add_argument("--seed-index", type=int, default=0, help="--data buffer: whose buffers")
     p.add_argument("--out", default="vin_supervised.json")
     a = p.parse_args(argv)
     env = envs.make("GridWorld", size=a.size)
@@ -83,13 +128,18 @@ def main(argv=None):
             raise SystemExit("--data random_walk needs --max-distance (the largest k of the pairs)")
         items, per_k = random_walk_pairs(env, a.maps, a.max_distance, jax.random.key(2))
         print(f"random-walk pairs per k: {per_k}", flush=True)
+    elif a.data == "buffer":
+        if not a.run:
+            raise SystemExit("--data buffer needs --run (a GridWorld run folder)")
+        items, per_k = run_buffer_items(a.run, a.method, a.seed_index, a.size)
+        print(f"buffer pairs per k: {per_k}", flush=True)
     net = VIN(num_outputs=8)
     params = net.init(jax.random.key(0), jax.tree.map(lambda x: x[:1], states.obs))
     tx = optax.adam(a.lr)
     opt = tx.init(params)
 
     def batch_of(idx):
-        if a.data == "random_walk":
+        if a.data != "optimal":
             rows = jax.tree.map(lambda x: x[idx], items)
             return hidlib.item_obs(env, rows), rows["action"]
         m, rc = idx[:, 0], idx[:, 1:].astype(jnp.int32)

@@ -33,3 +33,31 @@ def test_random_walk_pairs_are_true_k_step_with_a_first_move_one_closer():
         items["sim"], items["goal"], items["action"])
     np.testing.assert_array_equal(np.asarray(before), k)
     np.testing.assert_array_equal(np.asarray(after), k - 1)
+
+
+def test_buffer_data_is_the_runs_final_hid_buffer(tmp_path):
+    """--data buffer trains on exactly the pairs a GridWorld run's checkpoint holds."""
+    import jax
+    import numpy as np
+    import pytest
+
+    import envs
+    from experiments import gridworld
+
+    run = tmp_path / "run"
+    summary = gridworld.main(["--size", "8", "--episodes", "4", "--eval-every", "2", "--eval-maps", "10",
+                              "--seeds", "2", "--updates-per-episode", "2", "--methods", "PCHID ground truth",
+                              "--checkpoint-every", "1", "--out", str(run)])
+    accepted = summary["methods"]["PCHID ground truth"]["accepted_per_k"]  # mean over the 2 seeds
+    both = [vin_supervised.run_buffer_items(str(run), "PCHID ground truth", s, size=8) for s in (0, 1)]
+    np.testing.assert_allclose(np.mean([per_k for _, per_k in both], axis=0), accepted)
+    items, per_k = both[0]
+    env = envs.make("GridWorld", size=8)
+    np.testing.assert_array_equal(np.asarray(jax.vmap(env.steps_to)(items["sim"], items["goal"])),
+                                  np.asarray(items["k"]))  # the ground-truth TEST kept only true k-step pairs
+    out = tmp_path / "v.json"
+    vin_supervised.main(["--size", "8", "--maps", "4", "--steps", "2", "--data", "buffer", "--run", str(run),
+                         "--out", str(out)])
+    assert json.loads(out.read_text())["pairs_per_k"] == per_k
+    with pytest.raises(SystemExit, match="trained on 8x8"):
+        vin_supervised.run_buffer_items(str(run), "PCHID ground truth", 0, size=16)
