@@ -37,7 +37,7 @@ import envs
 from benchmarks.gridworld_by_distance import success_by_distance
 from envs.gridworld import UNREACHABLE, bfs_distances, neighbour_values
 from hid_jax import hid as hidlib
-from hid_jax import runs
+from hid_jax import replay, runs
 from hid_jax.networks import VIN
 from hid_jax.rollout import collect_episodes, first_success_step
 
@@ -50,24 +50,34 @@ def optimal_labels(dist: jax.Array):
     return jnp.argmin(nb, -1), nb.min(-1) < dist
 
 
+def buffer_items(buf: replay.ItemBuffer):
+    """Every item held by one (unbatched) HID buffer, slot after slot, and the count per k."""
+    size = np.asarray(buf.size)
+    slot = np.concatenate([np.full(n, i) for i, n in enumerate(size)])
+    index = np.concatenate([np.arange(n) for n in size])
+    items = jax.tree.map(lambda d: jnp.asarray(np.asarray(d)[slot, index]), buf.data)
+    per_k = np.bincount(np.asarray(items["k"]), minlength=len(size) + 1)[1:]
+    return items, [int(c) for c in per_k]
+
+
 def random_walk_pairs(env, maps: int, max_distance: int, key: jax.Array):
     """The ground-truth k-step HID items (k <= ``max_distance``) of one random-action episode on each
-    of ``maps`` fresh maps, as PCHID's buffers would keep them; and the count per k."""
+    of ``maps`` fresh maps, kept as PCHID keeps them (``hid.relabel_test_store``, B_1..B_K large
+    enough for all); and the count per k."""
     n_act = env.spec.action_space.n
     walk = lambda params, obs, k: jax.random.randint(k, obs["position"].shape[:1], 0, n_act)
     episodes = jax.jit(lambda k: collect_episodes(env, walk, None, k, maps))(key)
-    cands = hidlib.make_candidates(env, episodes, max_distance, jnp.int32(max_distance))
-    keep = np.flatnonzero(np.asarray(hidlib.ground_truth_test(env, cands) & cands.valid & ~cands.trivial))
-    items = jax.tree.map(lambda x: x[keep], hidlib.hid_items(cands))
-    per_k = np.bincount(np.asarray(items["k"]), minlength=max_distance + 1)[1:]
-    return items, [int(c) for c in per_k]
+    buf = replay.item_buffer_init(hidlib.hid_item_shapes(env, episodes), max_distance,
+                                  maps * env.spec.episode_length)
+    # (the ground-truth TEST draws nothing from the key)
+    buf, _ = hidlib.relabel_test_store(env, buf, episodes, jnp.int32(max_distance), key, test="ground_truth",
+                                       k_max=max_distance, slot_per_k=True)
+    return buffer_items(buf)
 
 
 def run_buffer_items(run_dir: str, method: str, seed_index: int, size: int):
     """The HID items of one seed's buffers at the last checkpoint of a GridWorld run folder."""
     from pathlib import Path
-
-    import orbax.checkpoint as ocp
 
     from experiments import gridworld
     from hid_jax import checkpoint
@@ -79,25 +89,18 @@ def run_buffer_items(run_dir: str, method: str, seed_index: int, size: int):
         raise SystemExit(f"--size {size}, but {run_dir} trained on {exp.size}x{exp.size} maps")
     if not 0 <= seed_index < exp.seeds:
         raise SystemExit(f"--seed-index {seed_index}: {run_dir} has seeds 0..{exp.seeds - 1}")
-    folder = Path(run_dir) / "checkpoints" / method.replace(" ", "_")
-    step = checkpoint.latest_step(folder)
-    if step is None:
+    folder = runs.checkpoint_dir(run_dir, method)
+    if checkpoint.latest_step(folder) is None:
         raise SystemExit(f"no complete checkpoint in {folder}")
     env = envs.make("GridWorld", size=exp.size)
     trainer = make_train(env, gridworld.method_config(method, exp))
-    keys = jax.random.split(jax.random.key(exp.seed), exp.seeds)
-    abstract = jax.eval_shape(jax.vmap(trainer.init), keys)
-    state = ocp.PyTreeCheckpointer().restore(str(folder / str(step) / "state"))["runner"]
-    leaves, treedef = jax.tree_util.tree_flatten(abstract)
-    if len(state) != len(leaves):
-        raise SystemExit(f"{folder}/{step} holds {len(state)} runner leaves, this checkout's runner has {len(leaves)}")
-    runner = jax.tree_util.tree_unflatten(treedef, [state[name] for name in sorted(state)])
-    buf = runner.hid_buffer
-    rows = [(slot, i) for slot in range(buf.size.shape[1]) for i in range(int(buf.size[seed_index, slot]))]
-    slot, idx = (np.array(x) for x in zip(*rows))
-    items = jax.tree.map(lambda d: jnp.asarray(np.asarray(d)[seed_index, slot, idx]), buf.data)
-    per_k = np.bincount(np.asarray(items["k"]), minlength=buf.size.shape[1] + 1)[1:]
-    return items, [int(c) for c in per_k]
+    keys = jax.random.split(jax.random.key(exp.seed), exp.seeds)  # experiments.common.run_methods' seeds
+    try:
+        runner, _ = checkpoint.load_runner(folder, trainer, keys, fingerprint={
+            "method": method, "env": checkpoint.env_fingerprint(env)})
+    except checkpoint.CheckpointError as err:
+        raise SystemExit(str(err)) from None
+    return buffer_items(jax.tree.map(lambda x: x[seed_index], runner.hid_buffer))
 
 
 def main(argv=None):
@@ -117,24 +120,25 @@ def main(argv=None):
     p.add_argument("--out", default="vin_supervised.json")
     a = p.parse_args(argv)
     env = envs.make("GridWorld", size=a.size)
-    states = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.key(1), a.maps))
-    goal, image = states.sim.goal, states.obs["observation"]
-    dist = jax.jit(jax.vmap(bfs_distances))(states.sim.obstacles, goal)
-    labels, closer = jax.jit(jax.vmap(optimal_labels))(dist)
-    cells = np.argwhere(np.asarray(closer & (dist > 0) & (dist <= a.max_distance)))  # (N, 3): map, row, col
-    per_k = None
-    if a.data == "random_walk":
+    if a.data == "optimal":
+        states = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.key(1), a.maps))
+        goal, image = states.sim.goal, states.obs["observation"]
+        dist = jax.jit(jax.vmap(bfs_distances))(states.sim.obstacles, goal)
+        labels, closer = jax.jit(jax.vmap(optimal_labels))(dist)
+        cells = np.argwhere(np.asarray(closer & (dist > 0) & (dist <= a.max_distance)))  # (N, 3): map, row, col
+        per_k = None
+    elif a.data == "random_walk":
         if a.max_distance >= UNREACHABLE - 1:
             raise SystemExit("--data random_walk needs --max-distance (the largest k of the pairs)")
         items, per_k = random_walk_pairs(env, a.maps, a.max_distance, jax.random.key(2))
         print(f"random-walk pairs per k: {per_k}", flush=True)
-    elif a.data == "buffer":
+    else:
         if not a.run:
             raise SystemExit("--data buffer needs --run (a GridWorld run folder)")
         items, per_k = run_buffer_items(a.run, a.method, a.seed_index, a.size)
         print(f"buffer pairs per k: {per_k}", flush=True)
     net = VIN(num_outputs=8)
-    params = net.init(jax.random.key(0), jax.tree.map(lambda x: x[:1], states.obs))
+    params = net.init(jax.random.key(0), jax.tree.map(lambda x: x[None], env.reset(jax.random.key(1)).obs))
     tx = optax.adam(a.lr)
     opt = tx.init(params)
 

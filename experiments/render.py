@@ -212,45 +212,12 @@ def restore(run: Run, method: Optional[str] = None, seed_index: int = 0) -> Rest
     if trainer.policy is None:
         raise RenderError(f"the {spec_method.family!r} trainer does not expose its deterministic policy "
                           f"({fc.FAMILIES[spec_method.family].module}: Trainer.policy)")
-    # The seed keys and checkpoint fingerprint of experiments.common.run_methods.
+    # The seed keys of experiments.common.run_methods; the env is checked against the saved one.
     keys = jax.random.split(jax.random.key(exp.seed), exp.seeds)
-    directory = runs.checkpoint_dir(run.path, method)
-    saved = checkpoint.read_fingerprint(directory)
-    spec = checkpoint.Checkpointing(directory, resume=True, fingerprint={
-        "method": method, "env": checkpoint.env_fingerprint(env), "eval": saved.get("eval")})
-    abstract = jax.eval_shape(jax.vmap(trainer.init), keys)  # traced only: no compile
-    manager = checkpoint.open_manager(spec, trainer, keys, abstract)
-    try:
-        step = checkpoint.latest_step(directory)
-        abstract_metrics = _saved_metrics(directory, step)
-        if abstract_metrics is None:  # tracing the chunk gives the same, slower (half a minute on a CPU)
-            abstract_metrics = jax.eval_shape(jax.vmap(trainer.chunk), abstract)[1]
-        runner, chunk, _ = manager.restore(abstract, abstract_metrics, step=step)
-    finally:
-        manager.close()
+    runner, chunk = checkpoint.load_runner(runs.checkpoint_dir(run.path, method), trainer, keys, fingerprint={
+        "method": method, "env": checkpoint.env_fingerprint(env)})
     one = jax.tree.map(lambda x: x[seed_index], runner)
     return Restored(run, method, env, trainer, one, chunk, seed_index)
-
-
-def _saved_metrics(directory: Path, step: int) -> Optional[List[jax.ShapeDtypeStruct]]:
-    """One chunk's metrics (seed axis first) as saved in the checkpoint's history, from orbax's
-    metadata; the history is not used here, only read back.  None if the metadata is unreadable."""
-    import logging
-
-    import orbax.checkpoint as ocp
-
-    absl = logging.getLogger("absl")
-    level = absl.level
-    absl.setLevel(logging.ERROR)  # orbax warns that a StandardSave item has no step metadata file
-    try:
-        meta = ocp.StandardCheckpointer().metadata(Path(directory).absolute() / str(step) / "state")
-        history = getattr(meta, "item_metadata", meta)["history"]
-        return [jax.ShapeDtypeStruct(tuple(x.shape[:1]) + tuple(x.shape[2:]), x.dtype)
-                for _, x in sorted(history.items())]
-    except Exception:  # any orbax failure: fall back to tracing
-        return None
-    finally:
-        absl.setLevel(level)
 
 
 # --------------------------------------------------------------------------- rollout and frames

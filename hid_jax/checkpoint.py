@@ -227,16 +227,69 @@ def _short(x: Any, n: int = 120) -> str:
 
 # ------------------------------------------------------------------ the manager
 
-def open_manager(spec: Checkpointing, trainer, keys, abstract_runner) -> "Manager":
-    """Check ``spec.directory`` against this run (resume or fresh) and open it for saving."""
-    return Manager(spec, run_fingerprint(spec, trainer, keys, abstract_runner))
+def open_manager(spec: Checkpointing, trainer, keys, abstract_runner, read_only: bool = False) -> "Manager":
+    """Check ``spec.directory`` against this run (resume or fresh) and open it for saving
+    (``read_only``: for :meth:`Manager.restore` alone; the folder is checked, never written)."""
+    return Manager(spec, run_fingerprint(spec, trainer, keys, abstract_runner), read_only=read_only)
+
+
+def load_runner(directory, trainer, keys, fingerprint: Optional[Mapping[str, Any]] = None,
+                step: Optional[int] = None) -> Tuple[Any, int]:
+    """(runner, chunks done) of the checkpoint in ``directory`` (the latest, or ``step``), for a
+    look at a trained run (rendering, its buffers ...), read only.
+
+    ``trainer`` and ``keys`` must be the run's own (rebuilt from its config as the experiment
+    built them): the saved fingerprint's trainer config, seeds and runner structure are checked
+    against them, and the ``fingerprint`` entries given (e.g. ``{"env": env_fingerprint(env)}``)
+    against the saved ones; its other entries are taken as saved.  The runner has the seed axis first.
+    """
+    directory = Path(directory)
+    saved = read_fingerprint(directory)
+    abstract = jax.eval_shape(jax.vmap(trainer.init), keys)  # traced only: no compile
+    own = run_fingerprint(Checkpointing(directory), trainer, keys, abstract)
+    extras = {name: value for name, value in saved.items() if name not in own}
+    extras.update(fingerprint or {})
+    manager = open_manager(Checkpointing(directory, resume=True, fingerprint=extras), trainer, keys, abstract,
+                           read_only=True)
+    try:
+        step = latest_step(directory) if step is None else step
+        abstract_metrics = saved_metrics(directory, step)
+        if abstract_metrics is None:  # tracing the chunk gives the same, slower (half a minute on a CPU)
+            abstract_metrics = jax.eval_shape(jax.vmap(trainer.chunk), abstract)[1]
+        runner, chunk, _ = manager.restore(abstract, abstract_metrics, step=step)
+    finally:
+        manager.close()
+    return runner, chunk
+
+
+def saved_metrics(directory, step: int) -> Optional[List[jax.ShapeDtypeStruct]]:
+    """One chunk's metric leaves (seed axis first) as saved in checkpoint ``step``'s history, from
+    orbax's metadata (nothing is read back); None if the metadata is unreadable."""
+    import orbax.checkpoint as ocp
+
+    absl = logging.getLogger("absl")
+    level = absl.level
+    absl.setLevel(logging.ERROR)  # orbax warns that a StandardSave item has no step metadata file
+    try:
+        meta = ocp.StandardCheckpointer().metadata(Path(directory).absolute() / str(step) / "state")
+        history = getattr(meta, "item_metadata", meta)["history"]
+        return [jax.ShapeDtypeStruct(tuple(x.shape[:1]) + tuple(x.shape[2:]), x.dtype)
+                for _, x in sorted(history.items())]
+    except Exception:  # any orbax failure: the caller traces the chunk instead
+        return None
+    finally:
+        absl.setLevel(level)
 
 
 class Manager:
-    """An orbax CheckpointManager over one checkpoint directory, guarded by a fingerprint."""
+    """An orbax CheckpointManager over one checkpoint directory, guarded by a fingerprint
+    (``read_only``: an existing one, to restore from; nothing in the folder is written or cleaned)."""
 
-    def __init__(self, spec: Checkpointing, fingerprint: Dict[str, Any]):
+    def __init__(self, spec: Checkpointing, fingerprint: Dict[str, Any], read_only: bool = False):
         import orbax.checkpoint as ocp
+
+        if read_only and not spec.resume:
+            raise ValueError("Manager: read_only needs spec.resume (an existing checkpoint to read)")
 
         logging.getLogger("absl").setLevel(logging.WARNING)  # orbax logs every save at INFO
         self.spec, self.fingerprint, self._digest = spec, fingerprint, _digest(comparable(fingerprint))
@@ -258,7 +311,7 @@ class Manager:
             if latest > self.num_chunks:
                 raise CheckpointError(f"the checkpoint in {self.directory} is at chunk {latest}, beyond this "
                                       f"run's {self.num_chunks} chunks")
-            if saved != fingerprint and primary:  # a longer budget: record it
+            if saved != fingerprint and primary and not read_only:  # a longer budget: record it
                 from hid_jax.runs import write_json
 
                 write_json(self.directory / FINGERPRINT_FILE, fingerprint)
@@ -273,7 +326,9 @@ class Manager:
 
                 write_json(self.directory / FINGERPRINT_FILE, fingerprint)
         parallel.barrier("hid_jax.checkpoint.Manager")  # every process checked the folder; config.json written
-        options = ocp.CheckpointManagerOptions(max_to_keep=spec.keep, create=True, cleanup_tmp_directories=True,
+        self.read_only = read_only
+        options = ocp.CheckpointManagerOptions(max_to_keep=spec.keep, create=not read_only,
+                                               cleanup_tmp_directories=not read_only, read_only=read_only,
                                                enable_async_checkpointing=spec.async_save)
         self._ocp = ocp
         self._manager = ocp.CheckpointManager(self.directory, options=options, item_names=("state", "meta"))
@@ -281,6 +336,8 @@ class Manager:
     # -------------------------------------------------------------- save
     def save(self, step: int, runner, history: List[Any]) -> None:
         """Save ``runner`` and the metric history after ``step`` chunks (asynchronous when enabled)."""
+        if self.read_only:
+            raise CheckpointError(f"{self.directory} was opened read only")
         leaves = jax.tree_util.tree_leaves(runner)
         keys = {i: str(jax.random.key_impl(x)) for i, x in enumerate(leaves) if _is_key(x)}
         plain = [jax.random.key_data(x) if i in keys else x for i, x in enumerate(leaves)]

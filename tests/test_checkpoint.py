@@ -181,6 +181,28 @@ def test_missing_and_corrupt_checkpoints_are_refused(tiny, saved_run, tmp_path):
         Checkpointing(tmp_path, every=0)
 
 
+def test_load_runner_restores_the_run_and_writes_nothing(tiny, saved_run):
+    """checkpoint.load_runner (render, benchmarks): the saved runner as the run left it, checked
+    against the rebuilt trainer, and the folder untouched (even for a longer budget, which a
+    resume would record)."""
+    env, trainer, keys = tiny
+    files = lambda: {p: p.stat().st_mtime_ns for p in saved_run.rglob("*")}
+    before, config = files(), (saved_run / "config.json").read_text()
+    runner, chunk = checkpoint.load_runner(saved_run, trainer, keys, fingerprint={"env": checkpoint.env_fingerprint(env)})
+    assert chunk == 3 and files() == before and (saved_run / "config.json").read_text() == config
+    three, _ = training.run(shorter(trainer, 3), keys)
+    assert_same(resume_job.flat(runner), resume_job.flat(three))
+    env5 = envs.make("BitFlip", n_bits=5, episode_length=6)
+    with pytest.raises(CheckpointError, match=r"env\.config\.n_bits: saved 4, now 5"):
+        checkpoint.load_runner(saved_run, trainer, keys, fingerprint={"env": checkpoint.env_fingerprint(env5)})
+    other_lr = make_train(env, dataclasses.replace(trainer.config, lr=2e-3),
+                          eval_states=jax.vmap(env.reset)(jax.random.split(jax.random.key(5), 8)))
+    with pytest.raises(CheckpointError, match=r"trainer_config\.lr"):
+        checkpoint.load_runner(saved_run, other_lr, keys)
+    with pytest.raises(ValueError, match="read_only needs spec.resume"):
+        checkpoint.Manager(Checkpointing(saved_run), {"num_chunks": 1}, read_only=True)
+
+
 def test_tree_digest_tells_trees_apart():
     a = {"x": np.arange(3), "k": jax.random.key(0)}
     assert checkpoint.tree_digest(a) == checkpoint.tree_digest({"x": np.arange(3), "k": jax.random.key(0)})
