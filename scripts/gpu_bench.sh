@@ -93,6 +93,15 @@ JOBS
         | tee /tmp/gridworld_sweep.log
       cp /tmp/gridworld_sweep.log /tmp/gridworld/ 2>/dev/null
       tar czf "$out/gridworld_sweep.tgz" --exclude=checkpoints -C /tmp gridworld ;;
+    gridworld_variants)
+      # The behaviour / sampling study of experiments/README.md's GridWorld gap at 10 seeds and 1,000
+      # maps (CPU runs had 2 seeds and 300 maps): PCHID ground truth with random behaviour, epsilon
+      # 0.3, slot sampling; PCHID-5+HER with slot sampling; the items / epsilon-0.1 baseline and 1-step.
+      GRIDWORLD_RUNS="${GRIDWORLD_RUNS:-gt_random|PCHID ground truth|--hid-epsilon 1.0
+gt_eps03|PCHID ground truth|--hid-epsilon 0.3
+gt_slots|PCHID ground truth|--hid-sampling slots
+p5her_slots|PCHID-5+HER|--hid-sampling slots
+base|PCHID ground truth,PCHID 1-step|}" bash "$0" gridworld_race ;;
     gridworld_race)
       # GridWorld paper runs side by side, one per GRIDWORLD_RUNS line "name|methods|options" (e.g.
       # the same method under several options); each to the end or GRIDWORLD_LIMIT. Run folders
