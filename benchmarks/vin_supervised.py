@@ -77,26 +77,21 @@ def random_walk_pairs(env, maps: int, max_distance: int, key: jax.Array):
 
 def run_buffer_items(run_dir: str, method: str, seed_index: int, size: int):
     """The HID items of one seed's buffers at the last checkpoint of a GridWorld run folder."""
-    from pathlib import Path
-
     from experiments import gridworld
     from hid_jax import checkpoint
     from hid_jax.discrete import make_train
 
-    saved = json.loads((Path(run_dir) / "config.json").read_text())
+    saved = runs.load_config(run_dir)
     exp = gridworld.GridWorldExperiment(**{f: saved[f] for f in saved if f in gridworld.GridWorldExperiment.__dataclass_fields__})
     if exp.size != size:
         raise SystemExit(f"--size {size}, but {run_dir} trained on {exp.size}x{exp.size} maps")
     if not 0 <= seed_index < exp.seeds:
         raise SystemExit(f"--seed-index {seed_index}: {run_dir} has seeds 0..{exp.seeds - 1}")
-    folder = runs.checkpoint_dir(run_dir, method)
-    if checkpoint.latest_step(folder) is None:
-        raise SystemExit(f"no complete checkpoint in {folder}")
     env = envs.make("GridWorld", size=exp.size)
     trainer = make_train(env, gridworld.method_config(method, exp))
     keys = jax.random.split(jax.random.key(exp.seed), exp.seeds)  # experiments.common.run_methods' seeds
     try:
-        runner, _ = checkpoint.load_runner(folder, trainer, keys, fingerprint={
+        runner, _ = checkpoint.load_runner(runs.checkpoint_dir(run_dir, method), trainer, keys, fingerprint={
             "method": method, "env": checkpoint.env_fingerprint(env)})
     except checkpoint.CheckpointError as err:
         raise SystemExit(str(err)) from None
