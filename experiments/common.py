@@ -97,7 +97,10 @@ def discrete_status(name: str, config: Any, i: int, metrics: Dict[str, Any]) -> 
     ret = float(jnp.mean(metrics["train"]["episode_return"]))
     k = float(jnp.mean(metrics["train"]["k"][:, -1]))
     episodes = (i + 1) * config.eval_every * config.num_envs
-    return f"ep {episodes}  eval success {success:.2f}  return {ret:.2f}  K {k:.0f}"
+    line = f"ep {episodes}  eval success {success:.2f}  return {ret:.2f}  K {k:.0f}"
+    if "eval_follows_hid" in metrics:  # averaged outputs: how often the HID net decides
+        line += f"  follows HID {float(jnp.mean(metrics['eval_follows_hid'])):.2f}"
+    return line
 
 
 def run_methods(env, method_configs: Mapping[str, Any], seeds: int, seed: int,
@@ -311,6 +314,11 @@ def summarise(env, config: Any, metrics: Dict[str, Any], wall_clock_s: float, se
         out["test_accuracy"] = float(flat["test_correct"].sum() / flat["test_considered"].sum())
         out["test_recall"] = float(flat["test_hits"].sum() / max(flat["test_positives"].sum(), 1.0))
         out["test_candidates"] = float(flat["test_considered"].sum() / seeds)
+    for name, value in metrics.items():  # further evaluation figures, e.g. discrete.averaging_diagnostics
+        if name.startswith("eval_") and name != "eval_success":
+            value = np.asarray(value)  # (seeds, chunks)
+            out["curves"][name + "_per_seed"] = value.tolist()
+            out[name] = float(value[:, -1].mean())
     if "accepted_per_k" in flat:
         out["accepted_per_k"] = flat["accepted_per_k"].sum(axis=1).mean(axis=0).tolist()
     return out

@@ -21,7 +21,7 @@ import jax.numpy as jnp
 
 import envs
 from experiments import common
-from hid_jax import replay, runs, training
+from hid_jax import discrete, replay, runs, training
 from hid_jax.cli import field, parse_config
 from hid_jax.discrete import DiscreteConfig
 
@@ -94,6 +94,8 @@ class GridWorldExperiment(common.ExperimentConfig):
     hid_lr: float = field(3e-4, "HID learning rate (Adam, separate from DQN's; the authors: 3e-4)")
     hid_sampling: str = field("items", "PCHID's buffers B_1..B_K: 'items' samples their union uniformly, "
                                        "'slots' each B_k equally often")
+    average_outputs: str = field("raw", "averaged combinations (+DQN, +HER): 'raw' acts on Q + w * HID logits as "
+                                        "the authors, 'standardised' standardises each over the actions first")
 
     def validate(self) -> None:
         super().validate()
@@ -104,6 +106,8 @@ class GridWorldExperiment(common.ExperimentConfig):
             raise ValueError(f"--hid-lr must be > 0, got {self.hid_lr}")
         if self.hid_sampling not in replay.SLOT_SAMPLING:
             raise ValueError(f"--hid-sampling must be one of {replay.SLOT_SAMPLING}, got {self.hid_sampling!r}")
+        if self.average_outputs not in discrete.AVERAGE_OUTPUTS:
+            raise ValueError(f"--average-outputs must be one of {discrete.AVERAGE_OUTPUTS}, got {self.average_outputs!r}")
         if self.episodes % (self.eval_every) or self.eval_every % self.envs_per_iteration:
             raise ValueError(f"--episodes ({self.episodes}) must be a multiple of --eval-every ({self.eval_every}), "
                              f"itself a multiple of --envs-per-iteration ({self.envs_per_iteration})")
@@ -129,7 +133,7 @@ def method_config(name: str, exp: GridWorldExperiment) -> DiscreteConfig:
         updates_per_iteration=exp.updates_per_episode * exp.envs_per_iteration,
         gamma=0.9, lr=1e-3, batch_size=32, target_update_every=100, replay_transitions=30_000,
         hid_lr=exp.hid_lr, hid_batch_size=exp.hid_batch_size, hid_buffer_size=50_000, hid_sampling=exp.hid_sampling,
-        **overrides,
+        average_outputs=exp.average_outputs, **overrides,
     )
 
 

@@ -38,6 +38,7 @@ from hid_jax.training import Trainer, chunked_trainer, run  # noqa: F401  (the s
 RL_CHOICES = ("dqn", "none")
 HID_CHOICES = ("none", "pchid", "pehid")
 COMBINE_CHOICES = ("joint", "average", "binary_ir", "continuous_ir")
+AVERAGE_OUTPUTS = ("raw", "standardised")
 VIN_CONVS = ("auto", "lax", "shift", "im2col")
 
 
@@ -53,6 +54,7 @@ class DiscreteConfig(hidlib.MethodFlags):
     k_max: int = 1
     combine: str = "joint"
     hid_weight: float = 1.0  # joint: weight of the HID loss; average: weight w of the HID logits
+    average_outputs: str = "raw"  # average: what is mixed, see average_scores
     ir_scale: float = 0.1  # intrinsic reward scale
     # --- data
     num_envs: int = 1  # episodes collected per iteration
@@ -99,6 +101,8 @@ class DiscreteConfig(hidlib.MethodFlags):
             bad("epsilon", "must be in [0, 1]")
         if self.vin_conv not in VIN_CONVS:
             bad("vin_conv", f"must be one of {VIN_CONVS}")
+        if self.average_outputs not in AVERAGE_OUTPUTS:
+            bad("average_outputs", f"must be one of {AVERAGE_OUTPUTS}")
 
 
 @struct.dataclass
@@ -119,6 +123,25 @@ class Runner:
     key: jax.Array
     iteration: jax.Array
     gradient_steps: jax.Array
+
+
+def average_scores(q: jax.Array, hid_logits: jax.Array, weight, outputs: str = "raw") -> jax.Array:
+    """The action scores of combine="average" (greedy acting takes their argmax).
+
+    ``"raw"``: ``Q + w * logits``, as the authors' code.  The two are on unrelated scales:
+    Q-values differ between actions by a fraction of the reward, cross-entropy logits grow
+    as the HID net fits its data, so the HID policy can decide alone.  ``"standardised"``:
+    each output is first standardised over the actions of its state (zero mean, unit
+    spread), so ``w`` weighs the two policies' preferences on one scale.
+    """
+    if outputs == "raw":
+        return q + weight * hid_logits
+    if outputs == "standardised":
+        def standardise(x):
+            return (x - jnp.mean(x, -1, keepdims=True)) / (jnp.std(x, -1, keepdims=True) + 1e-6)
+
+        return standardise(q) + weight * standardise(hid_logits)
+    raise ValueError(f"average outputs must be one of {AVERAGE_OUTPUTS}, got {outputs!r}")
 
 
 def _greedy(apply_scores):
@@ -171,6 +194,8 @@ def make_train(env: GoalEnv, config: DiscreteConfig, eval_states: Optional[State
     replay_episodes = max(c.replay_transitions // t_len, c.num_envs)
 
     # ---------------------------------------------------------------- acting
+    averaging = c.uses_rl and c.uses_hid and c.combine == "average"
+
     def hid_logits(params_q, params_hid, obs):
         return net.apply(params_q if c.shared_network else params_hid, obs)
 
@@ -179,8 +204,8 @@ def make_train(env: GoalEnv, config: DiscreteConfig, eval_states: Optional[State
         if not c.uses_rl:
             return net.apply(hid_params, obs)
         q = net.apply(q_params, obs)
-        if c.uses_hid and c.combine == "average":
-            q = q + c.hid_weight * net.apply(hid_params, obs)
+        if averaging:
+            q = average_scores(q, net.apply(hid_params, obs), c.hid_weight, c.average_outputs)
         return q
 
     behaviour = _epsilon_greedy(act_scores, c.epsilon, n_act)
@@ -314,7 +339,24 @@ def make_train(env: GoalEnv, config: DiscreteConfig, eval_states: Optional[State
     def evaluate(runner: Runner) -> Dict[str, jax.Array]:
         first = first_success_step(env, greedy_act, (runner.q_params, runner.hid_params), jax.random.key(0),
                                    eval_states, eval_steps)
-        return {"eval_success": jnp.mean((first <= eval_budget).astype(jnp.float32))}
+        out = {"eval_success": jnp.mean((first <= eval_budget).astype(jnp.float32))}
+        if averaging:
+            out.update(averaging_diagnostics(runner))
+        return out
+
+    def averaging_diagnostics(runner: Runner) -> Dict[str, jax.Array]:
+        # On the evaluation starts: the spread (max - min over actions) of each output, and how
+        # often the mixed policy's action is each part's own greedy action.
+        q = net.apply(runner.q_params, eval_states.obs)
+        logits = net.apply(runner.hid_params, eval_states.obs)
+        mixed = jnp.argmax(average_scores(q, logits, c.hid_weight, c.average_outputs), -1)
+
+        def spread(x):
+            return jnp.mean(jnp.max(x, -1) - jnp.min(x, -1))
+
+        return {"eval_q_spread": spread(q), "eval_hid_spread": spread(logits),
+                "eval_follows_hid": jnp.mean(mixed == jnp.argmax(logits, -1)),
+                "eval_follows_q": jnp.mean(mixed == jnp.argmax(q, -1))}
 
     return chunked_trainer(init, iteration, evaluate, c,
                            policy=lambda runner, obs: greedy_act((runner.q_params, runner.hid_params), obs, None))

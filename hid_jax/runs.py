@@ -334,7 +334,8 @@ class MetricsLog:
     A JSON line holds method, chunk (evaluations done), episodes, env_steps, the eval
     success (mean, std, per seed), the mean of every training metric of the chunk
     (``train_<name>``, e.g. ``train_return_mean`` / ``k_mean`` for the last K) and wall_s
-    (training time of this method, carried over a resume).  Thread-safe: several methods
+    (training time of this method, carried over a resume), and the seed mean of any other
+    ``eval_<name>`` figure of the chunk.  Thread-safe: several methods
     may share one run folder.  ``tensorboard=True`` also writes scalars to RUN_DIR/tb/METHOD.
     Only the primary process writes (:func:`is_primary`); the others compute the same lines.
     """
@@ -378,6 +379,9 @@ class MetricsLog:
         for name, v in train.items():
             if name not in ("episode_return", "episode_success", "k") and v.ndim == 2:
                 rec["train_" + name] = float(v.mean())
+        for name, v in m.items():  # further evaluation figures (e.g. discrete.averaging_diagnostics)
+            if name.startswith("eval_") and name != "eval_success":
+                rec[name] = float(np.mean(v))
         rec["wall_s"] = round(self.wall_s, 3)
         return rec
 

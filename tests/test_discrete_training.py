@@ -8,7 +8,7 @@ import pytest
 
 import envs
 from hid_jax import losses
-from hid_jax.discrete import DiscreteConfig, make_train, run
+from hid_jax.discrete import DiscreteConfig, average_scores, make_train, run
 
 BASE = dict(num_envs=16, num_iterations=30, eval_every=15, updates_per_iteration=32, gamma=0.98,
             batch_size=128, hid_batch_size=128, hid_lr=1e-3, replay_transitions=4000, hid_buffer_size=4000)
@@ -76,6 +76,7 @@ def test_chunk_does_not_retrace(bitflip5):
     (dict(combine="sum"), "combine"), (dict(rl="none"), "hid"), (dict(her_prob=1.5), "her_prob"),
     (dict(rl="none", hid="pchid", her_prob=0.8), "her_prob"), (dict(k_max=0), "k_max"),
     (dict(num_iterations=10, eval_every=3), "num_iterations"), (dict(hid_sampling="k"), "hid_sampling"),
+    (dict(average_outputs="softmax"), "average_outputs"),
 ])
 def test_bad_config_names_the_field(bitflip5, bad, field):
     with pytest.raises(ValueError, match=field):
@@ -121,3 +122,24 @@ def test_vin_conv_implementations_agree():
         b = VIN(conv=impl).apply(params, ev.obs)
         np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4 * float(jnp.max(jnp.abs(a))))
         chex.assert_trees_all_close(grad(VIN(conv=impl)), grad(lax_net), rtol=2e-3, atol=1e-6)
+
+
+def test_average_scores_by_hand():
+    """Raw averaging lets the larger-scaled output decide; standardised weighs both alike."""
+    q, logits = jnp.array([[0.0, 0.2, 0.1]]), jnp.array([[4.0, 0.0, 3.0]])
+    assert int(jnp.argmax(average_scores(q, logits, 1.0, "raw"))) == 0  # the HID net's favourite
+    mixed = average_scores(q, logits, 1.0, "standardised")
+    z = lambda x: (x - x.mean()) / x.std()
+    np.testing.assert_allclose(mixed[0], z(q[0]) + z(logits[0]), atol=1e-4)
+    assert int(jnp.argmax(mixed)) == 2  # the action both rank well
+    np.testing.assert_allclose(average_scores(q, 100.0 * logits, 1.0, "standardised"), mixed, atol=1e-4)
+
+
+@pytest.mark.parametrize("weight, follows", [(1e3, "eval_follows_hid"), (1e-3, "eval_follows_q")])
+def test_averaging_diagnostics_follow_the_weight(bitflip5, weight, follows):
+    """Standardised averaging with a very large (small) w acts as the HID net (the Q-net) alone."""
+    config = DiscreteConfig(**{**BASE, "num_iterations": 15}, **{**METHODS["HER+ID average"], "hid_weight": weight},
+                            average_outputs="standardised")
+    _, metrics = run(make_train(bitflip5, config), jax.random.split(jax.random.key(0), 1))
+    assert float(metrics[follows][0, -1]) == 1.0
+    assert float(metrics["eval_q_spread"][0, -1]) > 0 and float(metrics["eval_hid_spread"][0, -1]) > 0
