@@ -102,6 +102,14 @@ gt_eps03|PCHID ground truth|--hid-epsilon 0.3
 gt_slots|PCHID ground truth|--hid-sampling slots
 p5her_slots|PCHID-5+HER|--hid-sampling slots
 base|PCHID ground truth,PCHID 1-step|}" bash "$0" gridworld_race ;;
+    gridworld_averaging)
+      # Averaged outputs as the authors (raw Q + w * logits) against standardised outputs
+      # (discrete.average_scores), with the averaging diagnostics in each summary; PCHID ground
+      # truth with random behaviour beside them.
+      GRIDWORLD_RUNS="${GRIDWORLD_RUNS:-avg_raw|PCHID-1+DQN,PCHID-5+HER|
+avg_std|PCHID-1+DQN,PCHID-5+HER|--average-outputs standardised
+avg_std_her|PCHID-1+HER,PCHID-5+HER joint|--average-outputs standardised
+gt_random|PCHID ground truth|--hid-epsilon 1.0}" bash "$0" gridworld_race ;;
     gridworld_race)
       # GridWorld paper runs side by side, one per GRIDWORLD_RUNS line "name|methods|options" (e.g.
       # the same method under several options); each to the end or GRIDWORLD_LIMIT. Run folders
