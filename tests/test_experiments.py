@@ -61,7 +61,7 @@ def test_help_lists_every_option_with_default(capsys):
 
 @pytest.mark.parametrize("argv, word", [(["--methods", "nonsense"], "nonsense"), (["--episodes", "-5"], "episodes"),
                                         (["--size", "3"], "size"), (["--hid-batch-size", "0"], "hid-batch-size"),
-                                        (["--hid-lr", "0"], "hid-lr")])
+                                        (["--hid-lr", "0"], "hid-lr"), (["--average-outputs", "mean"], "average-outputs")])
 def test_gridworld_rejects_bad_options_before_compiling(argv, word):
     proc = subprocess.run([sys.executable, "-m", "experiments.gridworld", *argv], capture_output=True, text=True,
                           timeout=120)
@@ -148,6 +148,8 @@ def test_gridworld_hid_options_reach_the_method_configs():
     with pytest.raises(ValueError, match="--hid-sampling"):
         gridworld.GridWorldExperiment(hid_sampling="k").validate()
     assert (config.batch_size, config.lr) == (32, 1e-3)  # DQN's own settings are untouched
+    standardised = gridworld.GridWorldExperiment(average_outputs="standardised")
+    assert gridworld.method_config("PCHID-5+HER", standardised).average_outputs == "standardised"
 
 
 def test_gridworld_table_shows_the_paper_only_for_16x16(capsys):
