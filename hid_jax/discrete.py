@@ -128,9 +128,10 @@ class Runner:
 def average_scores(q: jax.Array, hid_logits: jax.Array, weight, outputs: str = "raw") -> jax.Array:
     """The action scores of combine="average" (greedy acting takes their argmax).
 
-    ``"raw"``: ``Q + w * logits``, as the authors' code.  The two are on unrelated scales:
-    Q-values differ between actions by a fraction of the reward, cross-entropy logits grow
-    as the HID net fits its data, so the HID policy can decide alone.  ``"standardised"``:
+    ``"raw"``: ``Q + w * logits``, as the authors' code.  The two are on unrelated scales
+    (cross-entropy logits grow as the HID net fits its data): on GridWorld the HID logits
+    spread ~10 over the actions against Q's ~1-3, and the HID net takes most decisions
+    (experiments/README.md, "Averaged outputs").  ``"standardised"``:
     each output is first standardised over the actions of its state (zero mean, unit
     spread), so ``w`` weighs the two policies' preferences on one scale.
     """
