@@ -314,11 +314,10 @@ def summarise(env, config: Any, metrics: Dict[str, Any], wall_clock_s: float, se
         out["test_accuracy"] = float(flat["test_correct"].sum() / flat["test_considered"].sum())
         out["test_recall"] = float(flat["test_hits"].sum() / max(flat["test_positives"].sum(), 1.0))
         out["test_candidates"] = float(flat["test_considered"].sum() / seeds)
-    for name, value in metrics.items():  # further evaluation figures, e.g. discrete.averaging_diagnostics
-        if name.startswith("eval_") and name != "eval_success":
-            value = np.asarray(value)  # (seeds, chunks)
-            out["curves"][name + "_per_seed"] = value.tolist()
-            out[name] = float(value[:, -1].mean())
+    for name, value in runs.further_evaluation_metrics(metrics).items():
+        value = np.asarray(value)  # (seeds, chunks)
+        out["curves"][name + "_per_seed"] = value.tolist()
+        out[name] = float(value[:, -1].mean())
     if "accepted_per_k" in flat:
         out["accepted_per_k"] = flat["accepted_per_k"].sum(axis=1).mean(axis=0).tolist()
     return out

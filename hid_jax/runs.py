@@ -328,6 +328,12 @@ CSV_COLUMNS = ("method", "chunk", "episodes", "env_steps", "eval_success_mean", 
                "eval_success_per_seed", "train_return_mean", "train_success_mean", "k_mean", "wall_s")
 
 
+def further_evaluation_metrics(metrics: Mapping[str, Any]) -> Dict[str, Any]:
+    """A chunk's ``eval_<name>`` figures beside ``eval_success`` (e.g. discrete's averaging
+    diagnostics): logged and summarised as they come, whatever the trainer reports."""
+    return {name: v for name, v in metrics.items() if name.startswith("eval_") and name != "eval_success"}
+
+
 class MetricsLog:
     """``RUN_DIR/metrics.jsonl`` and ``metrics.csv``: one line per evaluation point of one method.
 
@@ -379,9 +385,8 @@ class MetricsLog:
         for name, v in train.items():
             if name not in ("episode_return", "episode_success", "k") and v.ndim == 2:
                 rec["train_" + name] = float(v.mean())
-        for name, v in m.items():  # further evaluation figures (e.g. discrete.averaging_diagnostics)
-            if name.startswith("eval_") and name != "eval_success":
-                rec[name] = float(np.mean(v))
+        for name, v in further_evaluation_metrics(m).items():
+            rec[name] = float(np.mean(v))
         rec["wall_s"] = round(self.wall_s, 3)
         return rec
 
