@@ -11,9 +11,13 @@ Replays the committed reference recordings (``tests/fixtures/fetch``, written by
 
 All episodes of a task run as one vmapped batch (one compile per task).  The C-engine
 twin (``envs.fetch.host``, same edited model) is run too, to separate the effect of
-the model edits from the effect of the MJX engine.
+the model edits from the effect of the MJX engine.  ``--host-only`` runs the twin alone:
+a few seconds per task on a CPU, to check a physics lever's parity (substeps, solver
+iterations) before timing it on the GPU; MJX matches the twin on the same options (see
+envs/fetch/README.md).
 
     python -m benchmarks.fetch_parity --out results.json [--tasks FetchPush ...]
+    python -m benchmarks.fetch_parity --host-only --config "{'substeps': 10}" --out host10.json
 """
 
 from __future__ import annotations
@@ -29,6 +33,7 @@ import numpy as np
 
 import envs
 from envs.fetch import scripted
+from envs.fetch.env import FetchConfig
 from envs.fetch.host import HostFetch
 from benchmarks.timing import compiled, timed_calls
 
@@ -137,6 +142,7 @@ def main():
     p.add_argument("--tasks", nargs="*", default=["FetchReach", "FetchPush", "FetchSlide", "FetchPickAndPlace"])
     p.add_argument("--scripted", type=int, default=None, help="scripted episodes (default: all recorded)")
     p.add_argument("--host", action="store_true", help="also run the C-engine twin")
+    p.add_argument("--host-only", action="store_true", help="run the C-engine twin alone (no MJX, no compile)")
     p.add_argument("--config", default="{}", help="env config overrides as a Python dict literal")
     p.add_argument("--out", default="fetch_parity.json")
     p.add_argument("--gpu-lock", default="", help="flock file serialising GPU runs of parallel processes")
@@ -148,8 +154,19 @@ def main():
                "tasks": {}}
     for task in args.tasks:
         f = np.load(FIXTURES / f"{task}.npz")
-        env = envs.make(task, **overrides)
         xy, goal, kind = episodes(task, f, args.scripted)
+        if args.host_only:
+            config = FetchConfig(**overrides)
+            config.validate()
+            start = time.perf_counter()
+            hobs, hsucc = run_host(task, xy, goal, kind, f["rand_actions"], config)
+            r = {"host_c_engine": compare(task, f, hobs, hsucc, kind), "batch": int(len(kind)),
+                 "host_s": round(time.perf_counter() - start, 2)}
+            results["tasks"][task] = r
+            print(task, json.dumps(r), flush=True)
+            Path(args.out).write_text(json.dumps(results, indent=1))
+            continue
+        env = envs.make(task, **overrides)
         obs, succ, err, cs, rs = run_mjx(env, task, xy, goal, kind, f["rand_actions"], args.gpu_lock)
         r = {"mjx": compare(task, f, obs, succ, kind), "compile_s": round(cs, 1), "run_s": round(rs, 2),
              "batch": int(len(kind)), "physics_errors": int(err.sum())}

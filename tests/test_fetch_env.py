@@ -243,3 +243,30 @@ def test_pick_and_place_scripted_grasp_matches_reference():
     assert float(st.info["is_success"]) == f["scr_success"][e] == 1.0
     np.testing.assert_allclose(np.asarray(st.obs["achieved_goal"]), f["scr_achieved"][e], atol=0.02)
     assert worst < 5e-3, worst
+
+
+def test_parity_benchmark_host_only_replays_the_reference(tmp_path):
+    """``benchmarks.fetch_parity --host-only``: the C twin alone on recorded Reach episodes,
+    within the documented parity (gripper <= 3 mm over 50 random steps, scripted successes
+    as the reference); a physics option reaches the twin (10 substeps: a larger error)."""
+    import json
+    import sys
+
+    from benchmarks import fetch_parity
+
+    def run(config, name):
+        out = tmp_path / name
+        argv = ["fetch_parity", "--host-only", "--tasks", "FetchReach", "--scripted", "3",
+                "--config", config, "--out", str(out)]
+        old, sys.argv = sys.argv, argv
+        try:
+            fetch_parity.main()
+        finally:
+            sys.argv = old
+        return json.loads(out.read_text())["tasks"]["FetchReach"]["host_c_engine"]
+
+    base, coarse = run("{}", "base.json"), run("{'substeps': 10}", "sub10.json")
+    assert base["rand_grip_max_err_mm_worst"] < 3.0
+    assert base["scripted_success"] == base["scripted_success_ref"] == 1.0
+    assert base["scripted_episodes"] == 3
+    assert base["rand_grip_max_err_mm_worst"] < coarse["rand_grip_max_err_mm_worst"] < 8.0
