@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
+import warnings
 from pathlib import Path
 from typing import Any, Callable, Dict, Mapping, Optional, Sequence
 
@@ -31,6 +32,7 @@ from hid_jax import checkpoint, cli, runs, sweep
 from hid_jax import parallel as parallelism  # run_methods has an argument named parallel
 from hid_jax.cli import field
 from hid_jax.discrete import DiscreteConfig, make_train, run
+from hid_jax.hid import TEST_QUALITY_COUNTS
 
 
 @dataclasses.dataclass(frozen=True)
@@ -306,11 +308,12 @@ def summarise(env, config: Any, metrics: Dict[str, Any], wall_clock_s: float, se
     last = flat["episode_success"][:, -last_iters:].mean(axis=1)
     out["train_success_last100_mean"] = float(last.mean())
     out["train_success_last100_std"] = float(last.std())
-    for name in ("test_accuracy", "test_recall", "test_considered"):
+    # The TEST's counts per iteration (the accuracy / recall curves pool them over a window:
+    # pooled_test_quality); accuracy and recall pooled over all iterations and seeds.
+    for name in ("test_correct", "test_considered", "test_hits", "test_positives"):
         if name in flat:
             out["curves"][name + "_per_seed"] = flat[name].tolist()
     if "test_considered" in flat and flat["test_considered"].sum() > 0:
-        # Pooled over all iterations and seeds, from the raw counts.
         out["test_accuracy"] = float(flat["test_correct"].sum() / flat["test_considered"].sum())
         out["test_recall"] = float(flat["test_hits"].sum() / max(flat["test_positives"].sum(), 1.0))
         out["test_candidates"] = float(flat["test_considered"].sum() / seeds)
@@ -324,8 +327,30 @@ def summarise(env, config: Any, metrics: Dict[str, Any], wall_clock_s: float, se
 
 
 def curve(x, per_seed) -> Dict[str, list]:
+    """Mean and std over seeds at each x, of the seeds that have a value there (not NaN);
+    None where none has."""
     arr = np.asarray(per_seed, dtype=np.float64)
-    return {"x": list(x), "mean": arr.mean(axis=0).tolist(), "std": arr.std(axis=0).tolist()}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # an all-NaN column: None below
+        mean, std = np.nanmean(arr, axis=0), np.nanstd(arr, axis=0)
+    as_list = lambda v: [None if np.isnan(a) else float(a) for a in v]
+    return {"x": list(x), "mean": as_list(mean), "std": as_list(std)}
+
+
+def pooled_test_quality(curves: Mapping[str, Any], metric: str, window: int) -> Optional[np.ndarray]:
+    """A TEST's accuracy or recall per seed and iteration, pooled over a trailing window of
+    ``window`` iterations (the counts summed, then divided: hid.TEST_QUALITY_COUNTS); NaN where
+    the window judged no pair.  None if the run has no TEST counts."""
+    num, den = TEST_QUALITY_COUNTS[metric]
+    if num + "_per_seed" not in curves or den + "_per_seed" not in curves:
+        return None
+    sums = []
+    for name in (num, den):
+        total = np.cumsum(np.asarray(curves[name + "_per_seed"], np.float64), axis=1)
+        total[:, window:] = total[:, window:] - total[:, :-window]
+        sums.append(total)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(sums[1] > 0, sums[0] / np.where(sums[1] > 0, sums[1], 1.0), np.nan)
 
 
 def smooth(per_seed, window: int) -> np.ndarray:
@@ -363,11 +388,15 @@ def write_outputs(run_dir: Path, experiment: str, config: Any, results: Dict[str
             if metric == "eval_success":
                 lines[m] = curve(r[x_axis], r["eval_success_per_seed"])
             else:
-                key = {"train_return": "train_return_per_seed", "train_success": "train_success_per_seed",
-                       "test_accuracy": "test_accuracy_per_seed", "test_recall": "test_recall_per_seed"}[metric]
-                if key not in r:
-                    continue
-                per_seed = smooth(r[key], fig.get("smooth", 1))
+                if metric in ("test_accuracy", "test_recall"):
+                    per_seed = pooled_test_quality(r, metric, max(1, fig.get("smooth", 1)))
+                    if per_seed is None:
+                        continue
+                else:
+                    key = {"train_return": "train_return_per_seed", "train_success": "train_success_per_seed"}[metric]
+                    if key not in r:
+                        continue
+                    per_seed = smooth(r[key], fig.get("smooth", 1))
                 per_iteration = results[m][x_axis] / per_seed.shape[1]
                 x = ((np.arange(per_seed.shape[1]) + 1) * per_iteration).tolist()
                 lines[m] = curve(x, per_seed)

@@ -240,9 +240,16 @@ def rnd_test(novelty: jax.Array, cands: Candidates, threshold: float) -> jax.Arr
     return (cands.k == 1) | (novelty > threshold)
 
 
+# Each TEST quality ratio as (numerator, denominator) of test_quality's counts.  A batch that
+# judged no pair has no accuracy (test_quality reports 0 there): pool the counts over batches
+# (iterations, seeds) before dividing, as the summaries and the metrics log do.
+TEST_QUALITY_COUNTS = {"test_accuracy": ("test_correct", "test_considered"),
+                       "test_recall": ("test_hits", "test_positives")}
+
+
 def test_quality(accepted: jax.Array, truth: jax.Array, considered: jax.Array) -> Dict[str, jax.Array]:
     """Accuracy and recall of a TEST against ground truth over the ``considered`` rows,
-    plus the raw counts (so that several batches can be pooled exactly)."""
+    plus the raw counts (so that several batches can be pooled exactly: TEST_QUALITY_COUNTS)."""
     n = jnp.sum(considered)
     correct = jnp.sum((accepted == truth) & considered)
     positives = jnp.sum(truth & considered)

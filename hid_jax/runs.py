@@ -42,6 +42,7 @@ import jax
 import numpy as np
 
 from hid_jax import parallel
+from hid_jax.hid import TEST_QUALITY_COUNTS
 
 
 class RunDirExists(SystemExit):
@@ -254,7 +255,8 @@ def plot_curves(path: Path, title: str, xlabel: str, ylabel: str,
 
     fig, ax = plt.subplots(figsize=(6, 4))
     for i, (label, c) in enumerate(curves.items()):
-        x, m, s = np.asarray(c["x"]), np.asarray(c["mean"]), np.asarray(c["std"])
+        # None (no value at that x, e.g. a TEST that judged no pair) plots as a gap
+        x, m, s = (np.asarray(c[k], np.float64) for k in ("x", "mean", "std"))
         line, = ax.plot(x, m, label=label)
         ax.fill_between(x, m - s, m + s, alpha=0.2, color=line.get_color())
         if reference and label in reference:
@@ -385,6 +387,10 @@ class MetricsLog:
         for name, v in train.items():
             if name not in ("episode_return", "episode_success", "k") and v.ndim == 2:
                 rec["train_" + name] = float(v.mean())
+        for name, (num, den) in TEST_QUALITY_COUNTS.items():  # pooled over the chunk's iterations and seeds
+            if num in train and den in train:
+                total = train[den].sum()
+                rec["train_" + name] = float(train[num].sum() / total) if total > 0 else None
         for name, v in further_evaluation_metrics(m).items():
             rec[name] = float(np.mean(v))
         rec["wall_s"] = round(self.wall_s, 3)
