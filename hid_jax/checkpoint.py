@@ -243,17 +243,14 @@ def load_runner(directory, trainer, keys, fingerprint: Optional[Mapping[str, Any
     against them, and the ``fingerprint`` entries given (e.g. ``{"env": env_fingerprint(env)}``)
     against the saved ones; its other entries are taken as saved.  The runner has the seed axis first.
     """
-    from hid_jax.runs import to_jsonable
-
     directory = Path(directory)
     saved = read_fingerprint(directory)
     abstract = jax.eval_shape(jax.vmap(trainer.init), keys)  # traced only: no compile
     own = run_fingerprint(Checkpointing(directory), trainer, keys, abstract)
     extras = {name: value for name, value in saved.items() if name not in own}
     extras.update(fingerprint or {})
-    # the fingerprint run_fingerprint would build for this spec (own + extras), built once
-    manager = Manager(Checkpointing(directory, resume=True, fingerprint=extras),
-                      _normalise({**own, **to_jsonable(extras)}), read_only=True)
+    manager = open_manager(Checkpointing(directory, resume=True, fingerprint=extras), trainer, keys, abstract,
+                           read_only=True)
     try:
         step = latest_step(directory) if step is None else step
         abstract_metrics = saved_metrics(directory, step)
