@@ -6,7 +6,7 @@ Independent of HID: ``--maps`` training maps (``GridWorld.reset`` with a seed th
 set does not use), every free cell at optimal distance 1..``--max-distance`` from the goal
 labelled with an optimal action (the move to the neighbour of least BFS distance), and
 ``--steps`` Adam steps of batch ``--batch`` on the cross-entropy.  The greedy policy is then
-scored as ``experiments.gridworld`` scores it (the 1000 evaluation maps, 2n + 1 moves), by
+scored as ``experiments.gridworld`` scores it (``--eval-maps`` evaluation maps, 1000, 2n + 1 moves), by
 optimal distance.  ``--max-distance 5`` gives the VIN only what PCHID-5's ground-truth buffers
 could hold (goals at most 5 moves away) but on every such cell, which bounds what the
 architecture can do with that horizon.
@@ -20,6 +20,15 @@ the data a trajectory yields, rather than the learner, limits PCHID with the gro
 GridWorld run (``experiments.gridworld``'s run folder, its last checkpoint) ended with, one seed's
 (``--seed-index``) over every slot B_1..B_K: the same pairs the online learner had, in one
 offline schedule.  ``--maps`` is then ignored.
+
+``--policy run --run DIR`` trains nothing: the policy is the HID net that a GridWorld run's
+Interaction TEST rolled, at its last checkpoint (``--method``, ``--seed-index``), scored the same way.
+
+``--test-maps N`` then measures the Interaction TEST as PCHID-``--test-k`` runs it, with the
+policy (trained here or the run's) as the greedy policy: the k-step candidates (k <= ``--test-k``) of one episode on each
+of N fresh maps, collected by random actions and by the VIN acting epsilon-greedily (0.1), judged
+against BFS ground truth over the k >= 2 pairs.  It tells how good the policy must be for the TEST
+to reach a given accuracy, and where its errors fall (k, true distance).
 """
 
 from __future__ import annotations
@@ -75,8 +84,9 @@ def random_walk_pairs(env, maps: int, max_distance: int, key: jax.Array):
     return buffer_items(buf)
 
 
-def run_buffer_items(run_dir: str, method: str, seed_index: int, size: int):
-    """The HID items of one seed's buffers at the last checkpoint of a GridWorld run folder."""
+def run_seed_runner(run_dir: str, method: str, seed_index: int, size: int):
+    """One seed's training state (``discrete.Runner``) at the last checkpoint of a GridWorld run
+    folder, and that method's config."""
     from experiments import gridworld
     from hid_jax import checkpoint
     from hid_jax.discrete import make_train
@@ -88,33 +98,64 @@ def run_buffer_items(run_dir: str, method: str, seed_index: int, size: int):
     if not 0 <= seed_index < exp.seeds:
         raise SystemExit(f"--seed-index {seed_index}: {run_dir} has seeds 0..{exp.seeds - 1}")
     env = envs.make("GridWorld", size=exp.size)
-    trainer = make_train(env, gridworld.method_config(method, exp))
+    config = gridworld.method_config(method, exp)
+    trainer = make_train(env, config)
     keys = jax.random.split(jax.random.key(exp.seed), exp.seeds)  # experiments.common.run_methods' seeds
     try:
         runner, _ = checkpoint.load_runner(runs.checkpoint_dir(run_dir, method), trainer, keys, fingerprint={
             "method": method, "env": checkpoint.env_fingerprint(env)})
     except checkpoint.CheckpointError as err:
         raise SystemExit(str(err)) from None
-    return buffer_items(jax.tree.map(lambda x: x[seed_index], runner.hid_buffer))
+    return jax.tree.map(lambda x: x[seed_index], runner), config
 
 
-def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--size", type=int, default=16)
-    p.add_argument("--maps", type=int, default=2000)
-    p.add_argument("--steps", type=int, default=3000)
-    p.add_argument("--batch", type=int, default=128)
-    p.add_argument("--lr", type=float, default=1e-3)
-    p.add_argument("--max-distance", type=int, default=UNREACHABLE - 1)
-    p.add_argument("--data", choices=("optimal", "random_walk", "buffer"), default="optimal",
-                   help="optimal: every cell within --max-distance, BFS labels; random_walk: HID's ground-truth "
-                        "pairs of one random episode per map; buffer: a GridWorld run's final HID buffers")
-    p.add_argument("--run", default="", help="--data buffer: the GridWorld run folder")
-    p.add_argument("--method", default="PCHID ground truth", help="--data buffer: the method in that run")
-    p.add_argument("--seed-index", type=int, default=0, help="--data buffer: whose buffers")
-    p.add_argument("--out", default="vin_supervised.json")
-    a = p.parse_args(argv)
-    env = envs.make("GridWorld", size=a.size)
+def run_buffer_items(run_dir: str, method: str, seed_index: int, size: int):
+    """The HID items of one seed's buffers at the last checkpoint of a GridWorld run folder."""
+    runner, _ = run_seed_runner(run_dir, method, seed_index, size)
+    return buffer_items(runner.hid_buffer)
+
+
+def run_hid_params(run_dir: str, method: str, seed_index: int, size: int):
+    """The parameters of the net a GridWorld run's Interaction TEST rolls (``discrete``'s greedy
+    HID policy: the HID net's, or the shared net's under joint training), at its last checkpoint."""
+    runner, config = run_seed_runner(run_dir, method, seed_index, size)
+    if not config.uses_hid:
+        raise SystemExit(f"--policy run: {method!r} has no HID net")
+    return runner.q_params if config.shared_network else runner.hid_params
+
+
+def interaction_test_quality(env, greedy, params, maps: int, k_max: int, key: jax.Array, epsilon: float):
+    """Accuracy / recall of the Interaction TEST with ``greedy`` on the k <= ``k_max`` candidates
+    of one episode per fresh map (behaviour: ``greedy`` with probability 1 - ``epsilon``, else a
+    random action), over the k >= 2 pairs as ``hid.store_accepted`` reports them; plus the
+    candidates per (k, true distance) and how many of them the TEST accepted."""
+    n_act = env.spec.action_space.n
+
+    def behaviour(prm, obs, k):
+        k_coin, k_act = jax.random.split(k)
+        explore = jax.random.uniform(k_coin, obs["position"].shape[:1]) < epsilon
+        return jnp.where(explore, jax.random.randint(k_act, explore.shape, 0, n_act), greedy(prm, obs, None))
+
+    k_eps, k_test = jax.random.split(key)
+    episodes = jax.jit(lambda k: collect_episodes(env, behaviour, params, k, maps))(k_eps)
+    cands = hidlib.make_candidates(env, episodes, k_max, jnp.int32(k_max))
+    passed = jax.jit(lambda c: hidlib.interaction_test(env, greedy, params, k_test, c, k_max))(cands)
+    usable = np.asarray(cands.valid & ~cands.trivial & (cands.k >= 2))
+    distance = np.asarray(jax.jit(jax.vmap(env.steps_to))(cands.sim, cands.goal))
+    k, passed = np.asarray(cands.k), np.asarray(passed)
+    quality = hidlib.pooled_test_quality(hidlib.test_quality(passed, distance == k, usable))
+    table = {}
+    for kk in range(2, k_max + 1):
+        for d in range(1, kk + 1):
+            rows = usable & (k == kk) & (distance == d)
+            if rows.any():
+                table[f"k{kk}_d{d}"] = {"pairs": int(rows.sum()), "accepted": int(passed[rows].sum())}
+    return {"epsilon": epsilon, "pairs": int(usable.sum()), **quality, "by_k_and_distance": table}
+
+
+def train_on_data(env, net: VIN, a: argparse.Namespace):
+    """A VIN trained from scratch on ``--data`` (the script's first use): its parameters, the
+    training pairs, their count per k (None for optimal labels) and the loss curve."""
     if a.data == "optimal":
         states = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.key(1), a.maps))
         goal, image = states.sim.goal, states.obs["observation"]
@@ -132,7 +173,6 @@ def main(argv=None):
             raise SystemExit("--data buffer needs --run (a GridWorld run folder)")
         items, per_k = run_buffer_items(a.run, a.method, a.seed_index, a.size)
         print(f"buffer pairs per k: {per_k}", flush=True)
-    net = VIN(num_outputs=8)
     params = net.init(jax.random.key(0), jax.tree.map(lambda x: x[None], env.reset(jax.random.key(1)).obs))
     tx = optax.adam(a.lr)
     opt = tx.init(params)
@@ -162,7 +202,42 @@ def main(argv=None):
         if i % 500 == 0 or i == a.steps - 1:
             losses.append((i, float(loss)))
             print(f"step {i}  loss {float(loss):.3f}  {time.time() - start:.0f} s", flush=True)
-    ev = env.evaluation_set(1000)
+    return params, int(n_rows), per_k, losses
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--size", type=int, default=16)
+    p.add_argument("--maps", type=int, default=2000)
+    p.add_argument("--steps", type=int, default=3000)
+    p.add_argument("--batch", type=int, default=128)
+    p.add_argument("--lr", type=float, default=1e-3)
+    p.add_argument("--max-distance", type=int, default=UNREACHABLE - 1)
+    p.add_argument("--data", choices=("optimal", "random_walk", "buffer"), default="optimal",
+                   help="optimal: every cell within --max-distance, BFS labels; random_walk: HID's ground-truth "
+                        "pairs of one random episode per map; buffer: a GridWorld run's final HID buffers")
+    p.add_argument("--policy", choices=("trained", "run"), default="trained",
+                   help="trained: the VIN this script trains on --data; run: no training, the HID net at the "
+                        "last checkpoint of --run (its method's, its seed's), to score and to probe the TEST with")
+    p.add_argument("--run", default="", help="--data buffer / --policy run: the GridWorld run folder")
+    p.add_argument("--method", default="PCHID ground truth", help="--data buffer / --policy run: the method in that run")
+    p.add_argument("--seed-index", type=int, default=0, help="--data buffer / --policy run: whose buffers or net")
+    p.add_argument("--eval-maps", type=int, default=1000, help="evaluation maps (GridWorld.evaluation_set)")
+    p.add_argument("--test-maps", type=int, default=0,
+                   help="then measure the Interaction TEST with the policy on one episode per map of this many")
+    p.add_argument("--test-k", type=int, default=5, help="--test-maps: the largest k of the candidates (PCHID-K)")
+    p.add_argument("--out", default="vin_supervised.json")
+    a = p.parse_args(argv)
+    env = envs.make("GridWorld", size=a.size)
+    net = VIN(num_outputs=8)
+    start = time.time()
+    if a.policy == "run":
+        if not a.run:
+            raise SystemExit("--policy run needs --run (a GridWorld run folder)")
+        params, n_rows, per_k, losses = run_hid_params(a.run, a.method, a.seed_index, a.size), 0, None, []
+    else:
+        params, n_rows, per_k, losses = train_on_data(env, net, a)
+    ev = env.evaluation_set(a.eval_maps)
     budget = jax.vmap(env.evaluation_budget)(ev)
     greedy = lambda prm, obs, key: jnp.argmax(net.apply(prm, obs), -1)
     first = first_success_step(env, greedy, params, jax.random.key(0), ev, int(budget.max()))
@@ -175,6 +250,15 @@ def main(argv=None):
     print(f"pairs {n_rows}  eval success {success.mean():.3f}")
     for k, v in by.items():
         print(f"  n {k}: maps {v['maps']}  success {v['success']:.3f}")
+    if a.test_maps:
+        result["interaction_test"] = [
+            interaction_test_quality(env, greedy, params, a.test_maps, a.test_k, jax.random.key(3 + i), eps)
+            for i, eps in enumerate((1.0, 0.1))]
+        for q in result["interaction_test"]:
+            print(f"Interaction TEST (behaviour epsilon {q['epsilon']}): {q['pairs']} pairs with k >= 2, "
+                  f"accuracy {q['test_accuracy']:.3f}, recall {q['test_recall']:.3f}")
+            for cell, v in q["by_k_and_distance"].items():
+                print(f"  {cell}: {v['pairs']} pairs, {v['accepted']} accepted")
     with open(a.out, "w") as f:
         json.dump(result, f, indent=1)
 

@@ -32,7 +32,7 @@ from hid_jax import checkpoint, cli, runs, sweep
 from hid_jax import parallel as parallelism  # run_methods has an argument named parallel
 from hid_jax.cli import field
 from hid_jax.discrete import DiscreteConfig, make_train, run
-from hid_jax.hid import TEST_QUALITY_COUNTS
+from hid_jax import hid
 
 
 @dataclasses.dataclass(frozen=True)
@@ -309,13 +309,12 @@ def summarise(env, config: Any, metrics: Dict[str, Any], wall_clock_s: float, se
     out["train_success_last100_mean"] = float(last.mean())
     out["train_success_last100_std"] = float(last.std())
     # The TEST's counts per iteration (the accuracy / recall curves pool them over a window:
-    # pooled_test_quality); accuracy and recall pooled over all iterations and seeds.
+    # windowed_test_quality); accuracy and recall pooled over all iterations and seeds.
     for name in ("test_correct", "test_considered", "test_hits", "test_positives"):
         if name in flat:
             out["curves"][name + "_per_seed"] = flat[name].tolist()
     if "test_considered" in flat and flat["test_considered"].sum() > 0:
-        out["test_accuracy"] = float(flat["test_correct"].sum() / flat["test_considered"].sum())
-        out["test_recall"] = float(flat["test_hits"].sum() / max(flat["test_positives"].sum(), 1.0))
+        out.update({k: v for k, v in hid.pooled_test_quality(flat).items() if v is not None})
         out["test_candidates"] = float(flat["test_considered"].sum() / seeds)
     for name, value in runs.further_evaluation_metrics(metrics).items():
         value = np.asarray(value)  # (seeds, chunks)
@@ -337,11 +336,11 @@ def curve(x, per_seed) -> Dict[str, list]:
     return {"x": list(x), "mean": as_list(mean), "std": as_list(std)}
 
 
-def pooled_test_quality(curves: Mapping[str, Any], metric: str, window: int) -> Optional[np.ndarray]:
+def windowed_test_quality(curves: Mapping[str, Any], metric: str, window: int) -> Optional[np.ndarray]:
     """A TEST's accuracy or recall per seed and iteration, pooled over a trailing window of
     ``window`` iterations (the counts summed, then divided: hid.TEST_QUALITY_COUNTS); NaN where
     the window judged no pair.  None if the run has no TEST counts."""
-    num, den = TEST_QUALITY_COUNTS[metric]
+    num, den = hid.TEST_QUALITY_COUNTS[metric]
     if num + "_per_seed" not in curves or den + "_per_seed" not in curves:
         return None
     sums = []
@@ -389,7 +388,7 @@ def write_outputs(run_dir: Path, experiment: str, config: Any, results: Dict[str
                 lines[m] = curve(r[x_axis], r["eval_success_per_seed"])
             else:
                 if metric in ("test_accuracy", "test_recall"):
-                    per_seed = pooled_test_quality(r, metric, max(1, fig.get("smooth", 1)))
+                    per_seed = windowed_test_quality(r, metric, max(1, fig.get("smooth", 1)))
                     if per_seed is None:
                         continue
                 else:

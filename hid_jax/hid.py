@@ -25,6 +25,7 @@ from typing import Any, Callable, ClassVar, Dict, Optional, Tuple, Union
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 
 from envs.core import GoalEnv
@@ -240,29 +241,34 @@ def rnd_test(novelty: jax.Array, cands: Candidates, threshold: float) -> jax.Arr
     return (cands.k == 1) | (novelty > threshold)
 
 
-# Each TEST quality ratio as (numerator, denominator) of test_quality's counts.  A batch that
-# judged no pair has no accuracy (test_quality reports 0 there): pool the counts over batches
-# (iterations, seeds) before dividing, as the summaries and the metrics log do.
+# Each TEST quality ratio as (numerator, denominator) of test_quality's counts.  Only counts are
+# kept per batch: a batch that judged no pair has no ratio, so ratios are formed after pooling
+# the counts over batches (iterations, seeds, windows): pooled_test_quality.
 TEST_QUALITY_COUNTS = {"test_accuracy": ("test_correct", "test_considered"),
                        "test_recall": ("test_hits", "test_positives")}
 
 
 def test_quality(accepted: jax.Array, truth: jax.Array, considered: jax.Array) -> Dict[str, jax.Array]:
-    """Accuracy and recall of a TEST against ground truth over the ``considered`` rows,
-    plus the raw counts (so that several batches can be pooled exactly: TEST_QUALITY_COUNTS)."""
-    n = jnp.sum(considered)
-    correct = jnp.sum((accepted == truth) & considered)
-    positives = jnp.sum(truth & considered)
-    hits = jnp.sum(accepted & truth & considered)
-    f = lambda x: x.astype(jnp.float32)
+    """A TEST's counts against ground truth over the ``considered`` rows: pairs judged, judged
+    right, truly k-step, truly k-step and accepted (ratios: :func:`pooled_test_quality`)."""
+    f = lambda x: jnp.sum(x).astype(jnp.float32)
     return {
-        "test_accuracy": f(correct) / jnp.maximum(f(n), 1.0),
-        "test_recall": f(hits) / jnp.maximum(f(positives), 1.0),
-        "test_considered": f(n),
-        "test_correct": f(correct),
-        "test_positives": f(positives),
-        "test_hits": f(hits),
+        "test_considered": f(considered),
+        "test_correct": f((accepted == truth) & considered),
+        "test_positives": f(truth & considered),
+        "test_hits": f(accepted & truth & considered),
     }
+
+
+def pooled_test_quality(counts: Dict[str, Any]) -> Dict[str, Optional[float]]:
+    """Accuracy and recall from :func:`test_quality`'s counts summed over every batch given
+    (any array shape); None where no pair was judged (or none was truly k-step)."""
+    out: Dict[str, Optional[float]] = {}
+    for name, (num, den) in TEST_QUALITY_COUNTS.items():
+        if num in counts and den in counts:
+            total = float(np.sum(counts[den]))
+            out[name] = float(np.sum(counts[num])) / total if total > 0 else None
+    return out
 
 
 def store_accepted(env: GoalEnv, buffer: replay.ItemBuffer, cands: Candidates, passed: jax.Array, k_max: int,

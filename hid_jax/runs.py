@@ -42,7 +42,7 @@ import jax
 import numpy as np
 
 from hid_jax import parallel
-from hid_jax.hid import TEST_QUALITY_COUNTS
+from hid_jax.hid import pooled_test_quality
 
 
 class RunDirExists(SystemExit):
@@ -387,10 +387,8 @@ class MetricsLog:
         for name, v in train.items():
             if name not in ("episode_return", "episode_success", "k") and v.ndim == 2:
                 rec["train_" + name] = float(v.mean())
-        for name, (num, den) in TEST_QUALITY_COUNTS.items():  # pooled over the chunk's iterations and seeds
-            if num in train and den in train:
-                total = train[den].sum()
-                rec["train_" + name] = float(train[num].sum() / total) if total > 0 else None
+        for name, value in pooled_test_quality(train).items():  # over the chunk's iterations and seeds
+            rec["train_" + name] = value
         for name, v in further_evaluation_metrics(m).items():
             rec[name] = float(np.mean(v))
         rec["wall_s"] = round(self.wall_s, 3)

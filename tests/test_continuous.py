@@ -171,7 +171,8 @@ def test_method_solves_point_reach(point, name):
     if "PCHID" in name:
         assert float(metrics["train"]["k"][0, -1, -1]) > 1  # K grew during training
     if "interaction" in name:  # the TEST is checked against PointReach's exact steps_to
-        assert float(np.mean(metrics["train"]["test_accuracy"][0, -1])) > 0.5
+        last_chunk = {k: v[0, -1] for k, v in metrics["train"].items()}
+        assert hidlib.pooled_test_quality(last_chunk)["test_accuracy"] > 0.5
 
 
 def test_ddpg_without_her_stays_low(point):

@@ -164,7 +164,7 @@ def test_gridworld_table_shows_the_paper_only_for_16x16(capsys):
 
 def test_test_quality_pools_counts_where_a_batch_judged_nothing(tmp_path):
     """A TEST's accuracy / recall over iterations with no judged pair: pooled from the counts
-    (hid.test_quality reports 0 for such an iteration, which a plain mean would count)."""
+    (such an iteration has no ratio; averaging per-iteration ratios would count it as 0)."""
     import numpy as np
 
     from experiments import common
@@ -172,11 +172,11 @@ def test_test_quality_pools_counts_where_a_batch_judged_nothing(tmp_path):
 
     curves = {"test_correct_per_seed": [[0, 3, 1], [0, 0, 2]], "test_considered_per_seed": [[0, 4, 1], [0, 0, 2]],
               "test_hits_per_seed": [[0, 2, 1], [0, 0, 1]], "test_positives_per_seed": [[0, 2, 1], [0, 0, 2]]}
-    acc = common.pooled_test_quality(curves, "test_accuracy", window=2)
+    acc = common.windowed_test_quality(curves, "test_accuracy", window=2)
     np.testing.assert_allclose(acc, [[np.nan, 3 / 4, 4 / 5], [np.nan, np.nan, 1.0]])
-    np.testing.assert_allclose(common.pooled_test_quality(curves, "test_recall", window=1),
+    np.testing.assert_allclose(common.windowed_test_quality(curves, "test_recall", window=1),
                                [[np.nan, 1.0, 1.0], [np.nan, np.nan, 0.5]])
-    assert common.pooled_test_quality({}, "test_accuracy", 2) is None
+    assert common.windowed_test_quality({}, "test_accuracy", 2) is None
     c = common.curve([1, 2, 3], acc)  # seeds without a value are left out; none at all -> None
     assert c["mean"][0] is None and c["std"][0] is None
     assert c["mean"][1] == 0.75 and c["std"][1] == 0.0
@@ -185,8 +185,7 @@ def test_test_quality_pools_counts_where_a_batch_judged_nothing(tmp_path):
     assert (tmp_path / "gap.png").stat().st_size > 0
 
     # the metrics log pools a chunk's counts the same way (seeds, iterations)
-    train = {"episode_return": np.zeros((2, 3)), "test_accuracy": np.array([[0.0, 0.75, 1.0], [0.0, 0.0, 1.0]]),
-             **{k[:-len("_per_seed")]: np.asarray(v, float) for k, v in curves.items()}}
+    train = {"episode_return": np.zeros((2, 3)), **{k[:-len("_per_seed")]: np.asarray(v, float) for k, v in curves.items()}}
     log = runs.MetricsLog(tmp_path, "m", episodes_per_chunk=3, env_steps_per_chunk=3)
     rec = log.record(0, {"eval_success": np.zeros(2), "train": train})
     assert rec["train_test_accuracy"] == 6 / 7 and rec["train_test_recall"] == 4 / 5

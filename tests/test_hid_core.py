@@ -125,7 +125,7 @@ def test_relabel_test_store_keeps_what_each_test_accepts(grid):
     # The Interaction TEST with an optimal policy accepts what ground truth does.
     buf, metrics = store("interaction", greedy=oracle_policy(grid))
     np.testing.assert_array_equal(np.asarray(metrics["accepted_per_k"]), expected["ground_truth"])
-    assert float(metrics["test_accuracy"]) == 1.0
+    assert hidlib.pooled_test_quality(metrics) == {"test_accuracy": 1.0, "test_recall": 1.0}
     with pytest.raises(ValueError, match="needs the greedy policy"):
         store("interaction")
     with pytest.raises(ValueError, match="needs novelty"):
@@ -151,7 +151,7 @@ def test_interaction_with_optimal_policy_equals_ground_truth(grid):
     assert usable.sum() > 100
     np.testing.assert_array_equal(inter[usable], truth[usable])
     q = hidlib.test_quality(jnp.asarray(inter), jnp.asarray(truth), jnp.asarray(usable))
-    assert float(q["test_accuracy"]) == 1.0 and float(q["test_recall"]) == 1.0
+    assert hidlib.pooled_test_quality(q) == {"test_accuracy": 1.0, "test_recall": 1.0}
 
 
 def interaction_reference(env, policy, cands, k_max):
@@ -227,8 +227,14 @@ def test_test_quality_counts():
     truth = jnp.array([True, False, True, False, True])
     considered = jnp.array([True, True, True, True, False])
     q = hidlib.test_quality(accepted, truth, considered)
-    assert float(q["test_accuracy"]) == pytest.approx(2 / 4)
-    assert float(q["test_recall"]) == pytest.approx(1 / 2)
+    assert {k: float(v) for k, v in q.items()} == {"test_considered": 4, "test_correct": 2, "test_positives": 2,
+                                                  "test_hits": 1}
+    assert hidlib.pooled_test_quality(q) == {"test_accuracy": 2 / 4, "test_recall": 1 / 2}
+    # pooled over batches: counts summed before dividing; a batch that judged nothing has no ratio
+    nothing = hidlib.test_quality(accepted, truth, jnp.zeros_like(considered))
+    assert hidlib.pooled_test_quality(nothing) == {"test_accuracy": None, "test_recall": None}
+    both = jax.tree.map(lambda a, b: jnp.stack([a, b]), q, nothing)
+    assert hidlib.pooled_test_quality(both) == {"test_accuracy": 2 / 4, "test_recall": 1 / 2}
 
 
 def test_first_success_step(grid):

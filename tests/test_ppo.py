@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import envs
-from hid_jax import losses
+from hid_jax import hid, losses
 from hid_jax.ppo import PPOConfig, make_train, run
 from tests.storing import StoringPointReach
 
@@ -197,4 +197,4 @@ def test_pchid_ppo_learns_point_reach(point, combine, weight, floor):
     assert float(m["train"]["k"][-1, -1]) > 1  # K grew
     # Interaction TEST vs PointReach's steps_to on the k >= 2 candidates: it sharpens as the policy
     # learns (seen in the last iteration: joint 0.48, average 0.82; recall 1.0)
-    assert float(m["train"]["test_accuracy"][-1, -1]) > 0.3
+    assert hid.pooled_test_quality({k: v[-1, -1:] for k, v in m["train"].items()})["test_accuracy"] > 0.3

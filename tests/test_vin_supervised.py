@@ -59,5 +59,40 @@ def test_buffer_data_is_the_runs_final_hid_buffer(tmp_path):
     vin_supervised.main(["--size", "8", "--maps", "4", "--steps", "2", "--data", "buffer", "--run", str(run),
                          "--out", str(out)])
     assert json.loads(out.read_text())["pairs_per_k"] == per_k
+    # --policy run scores the run's own HID net: the run's last evaluation, on the same 10 maps
+    from hid_jax import runs
+
+    final = runs.read_metrics(run)[-1]["eval_success_per_seed"]
+    for seed in (0, 1):
+        vin_supervised.main(["--size", "8", "--policy", "run", "--run", str(run), "--seed-index", str(seed),
+                             "--eval-maps", "10", "--test-maps", "3", "--test-k", "3", "--out", str(out)])
+        r = json.loads(out.read_text())
+        assert r["eval_success"] == pytest.approx(final[seed]) and r["losses"] == []
+        assert [q["epsilon"] for q in r["interaction_test"]] == [1.0, 0.1]
     with pytest.raises(SystemExit, match="trained on 8x8"):
         vin_supervised.run_buffer_items(str(run), "PCHID ground truth", 0, size=16)
+
+
+def test_interaction_test_probe_against_known_policies():
+    """The TEST probe: an optimal (BFS) policy makes the Interaction TEST exact; any policy keeps
+    every true k-step pair, and a policy that never moves also keeps the shorter ones it fails."""
+    import jax
+    import envs
+    from tests.test_hid_core import oracle_policy, stay_policy
+
+    env = envs.make("GridWorld", size=8)
+    q = vin_supervised.interaction_test_quality(env, oracle_policy(env), None, maps=30, k_max=3,
+                                                key=jax.random.key(0), epsilon=1.0)
+    assert q["pairs"] > 100 and q["test_accuracy"] == 1.0 and q["test_recall"] == 1.0
+    for cell, v in q["by_k_and_distance"].items():  # accepted exactly where the true distance is k
+        k, d = (int(x) for x in cell[1:].split("_d"))
+        assert v["accepted"] == (v["pairs"] if d == k else 0), (cell, v)
+    assert sum(v["pairs"] for v in q["by_k_and_distance"].values()) == q["pairs"]
+
+    # any policy: no true k-step pair is reached sooner (recall 1); a blind one errs on the shorter ones
+    q = vin_supervised.interaction_test_quality(env, stay_policy, None, maps=30, k_max=3, key=jax.random.key(0),
+                                                epsilon=1.0)
+    cells = q["by_k_and_distance"]
+    assert q["test_recall"] == 1.0 and all(v["accepted"] == v["pairs"] for c, v in cells.items() if c[1] == c[-1])
+    wrong = sum(v["accepted"] for c, v in cells.items() if c[1] != c[-1])
+    assert wrong > 0 and abs(q["test_accuracy"] - (1 - wrong / q["pairs"])) < 1e-9
