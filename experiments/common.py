@@ -337,15 +337,19 @@ def curve(x, per_seed) -> Dict[str, list]:
 
 
 def windowed_test_quality(curves: Mapping[str, Any], metric: str, window: int) -> Optional[np.ndarray]:
-    """A TEST's accuracy or recall per seed and iteration over a trailing window of ``window``
-    iterations: the counts averaged as :func:`smooth` averages a curve, then divided
-    (hid.TEST_QUALITY_COUNTS); NaN where the window judged no pair.  None if the run has no TEST counts."""
+    """A TEST's accuracy or recall per seed and iteration, pooled over a trailing window of
+    ``window`` iterations (the counts summed, then divided: hid.TEST_QUALITY_COUNTS); NaN where
+    the window judged no pair.  None if the run has no TEST counts."""
     num, den = hid.TEST_QUALITY_COUNTS[metric]
     if num + "_per_seed" not in curves or den + "_per_seed" not in curves:
         return None
-    top, bottom = (smooth(curves[name + "_per_seed"], window) for name in (num, den))
+    sums = []
+    for name in (num, den):
+        total = np.cumsum(np.asarray(curves[name + "_per_seed"], np.float64), axis=1)
+        total[:, window:] = total[:, window:] - total[:, :-window]
+        sums.append(total)
     with np.errstate(invalid="ignore", divide="ignore"):
-        return np.where(bottom > 0, top / np.where(bottom > 0, bottom, 1.0), np.nan)
+        return np.where(sums[1] > 0, sums[0] / np.where(sums[1] > 0, sums[1], 1.0), np.nan)
 
 
 def smooth(per_seed, window: int) -> np.ndarray:
