@@ -86,7 +86,7 @@ def random_walk_pairs(env, maps: int, max_distance: int, key: jax.Array):
 
 def run_seed_runner(run_dir: str, method: str, seed_index: int, size: int):
     """One seed's training state (``discrete.Runner``) at the last checkpoint of a GridWorld run
-    folder, and that method's config."""
+    folder, that method's config and the run's experiment settings."""
     from experiments import gridworld
     from hid_jax import checkpoint
     from hid_jax.discrete import make_train
@@ -106,22 +106,23 @@ def run_seed_runner(run_dir: str, method: str, seed_index: int, size: int):
             "method": method, "env": checkpoint.env_fingerprint(env)})
     except checkpoint.CheckpointError as err:
         raise SystemExit(str(err)) from None
-    return jax.tree.map(lambda x: x[seed_index], runner), config
+    return jax.tree.map(lambda x: x[seed_index], runner), config, exp
 
 
 def run_buffer_items(run_dir: str, method: str, seed_index: int, size: int):
     """The HID items of one seed's buffers at the last checkpoint of a GridWorld run folder."""
-    runner, _ = run_seed_runner(run_dir, method, seed_index, size)
+    runner, _, _ = run_seed_runner(run_dir, method, seed_index, size)
     return buffer_items(runner.hid_buffer)
 
 
 def run_hid_params(run_dir: str, method: str, seed_index: int, size: int):
     """The parameters of the net a GridWorld run's Interaction TEST rolls (``discrete``'s greedy
-    HID policy: the HID net's, or the shared net's under joint training), at its last checkpoint."""
-    runner, config = run_seed_runner(run_dir, method, seed_index, size)
+    HID policy: the HID net's, or the shared net's under joint training), at its last checkpoint;
+    that method's config and the run's experiment settings."""
+    runner, config, exp = run_seed_runner(run_dir, method, seed_index, size)
     if not config.uses_hid:
         raise SystemExit(f"--policy run: {method!r} has no HID net")
-    return runner.q_params if config.shared_network else runner.hid_params
+    return (runner.q_params if config.shared_network else runner.hid_params), config, exp
 
 
 def interaction_test_quality(env, greedy, params, maps: int, k_max: int, key: jax.Array, epsilon: float):
@@ -218,25 +219,48 @@ def main(argv=None):
                         "pairs of one random episode per map; buffer: a GridWorld run's final HID buffers")
     p.add_argument("--policy", choices=("trained", "run"), default="trained",
                    help="trained: the VIN this script trains on --data; run: no training, the HID net at the "
-                        "last checkpoint of --run (its method's, its seed's), to score and to probe the TEST with")
+                        "last checkpoint of --run (its method's, its seed's), to score and to probe the TEST with "
+                        "(the run's own evaluation for PCHID alone; with a Q-net, the HID net alone, as its TEST rolls)")
     p.add_argument("--run", default="", help="--data buffer / --policy run: the GridWorld run folder")
     p.add_argument("--method", default="PCHID ground truth", help="--data buffer / --policy run: the method in that run")
     p.add_argument("--seed-index", type=int, default=0, help="--data buffer / --policy run: whose buffers or net")
-    p.add_argument("--eval-maps", type=int, default=1000, help="evaluation maps (GridWorld.evaluation_set)")
+    p.add_argument("--eval-maps", type=int, default=None,
+                   help="evaluation maps (GridWorld.evaluation_set); default 1000, or the run's with --policy run")
     p.add_argument("--test-maps", type=int, default=0,
                    help="then measure the Interaction TEST with the policy on one episode per map of this many")
-    p.add_argument("--test-k", type=int, default=5, help="--test-maps: the largest k of the candidates (PCHID-K)")
+    p.add_argument("--test-k", type=int, default=None,
+                   help="--test-maps: the largest k of the candidates (PCHID-K, >= 2); default 5, or the run's k_max")
     p.add_argument("--out", default="vin_supervised.json")
     a = p.parse_args(argv)
+    if a.test_maps < 0:
+        p.error(f"--test-maps must be >= 0, got {a.test_maps}")
+    if a.test_k is not None and a.test_k < 2:
+        p.error(f"--test-k must be >= 2 (the TEST judges k >= 2 pairs), got {a.test_k}")
+    if a.eval_maps is not None and a.eval_maps < 1:
+        p.error(f"--eval-maps must be >= 1, got {a.eval_maps}")
+    training = ("maps", "steps", "batch", "lr", "max_distance", "data")
+    if a.policy == "run":
+        if not a.run:
+            p.error("--policy run needs --run (a GridWorld run folder)")
+        ignored = [f"--{f.replace('_', '-')}" for f in training if getattr(a, f) != p.get_default(f)]
+        if ignored:
+            p.error(f"--policy run trains nothing: {', '.join(ignored)} would be ignored")
     env = envs.make("GridWorld", size=a.size)
     net = VIN(num_outputs=8)
     start = time.time()
     if a.policy == "run":
-        if not a.run:
-            raise SystemExit("--policy run needs --run (a GridWorld run folder)")
-        params, n_rows, per_k, losses = run_hid_params(a.run, a.method, a.seed_index, a.size), 0, None, []
+        params, config, exp = run_hid_params(a.run, a.method, a.seed_index, a.size)
+        n_rows, per_k, losses = 0, None, []
+        a.eval_maps = exp.eval_maps if a.eval_maps is None else a.eval_maps
+        a.test_k = max(config.k_max, 2) if a.test_k is None else a.test_k  # PCHID-1 has no k >= 2 pairs: probe k = 2
+        for f in training:  # not used: left out of the recorded arguments
+            delattr(a, f)
+        if config.uses_rl:
+            print(f"note: {a.method} acts with its Q-net; this scores its HID net alone (what its TEST rolls)")
     else:
         params, n_rows, per_k, losses = train_on_data(env, net, a)
+    a.eval_maps = 1000 if a.eval_maps is None else a.eval_maps
+    a.test_k = 5 if a.test_k is None else a.test_k
     ev = env.evaluation_set(a.eval_maps)
     budget = jax.vmap(env.evaluation_budget)(ev)
     greedy = lambda prm, obs, key: jnp.argmax(net.apply(prm, obs), -1)
@@ -255,8 +279,9 @@ def main(argv=None):
             interaction_test_quality(env, greedy, params, a.test_maps, a.test_k, jax.random.key(3 + i), eps)
             for i, eps in enumerate((1.0, 0.1))]
         for q in result["interaction_test"]:
+            show = lambda v: "-" if v is None else f"{v:.3f}"  # None: no pair judged / truly k-step
             print(f"Interaction TEST (behaviour epsilon {q['epsilon']}): {q['pairs']} pairs with k >= 2, "
-                  f"accuracy {q['test_accuracy']:.3f}, recall {q['test_recall']:.3f}")
+                  f"accuracy {show(q.get('test_accuracy'))}, recall {show(q.get('test_recall'))}")
             for cell, v in q["by_k_and_distance"].items():
                 print(f"  {cell}: {v['pairs']} pairs, {v['accepted']} accepted")
     with open(a.out, "w") as f:

@@ -309,7 +309,8 @@ def summarise(env, config: Any, metrics: Dict[str, Any], wall_clock_s: float, se
     out["train_success_last100_mean"] = float(last.mean())
     out["train_success_last100_std"] = float(last.std())
     # The TEST's counts per iteration (the accuracy / recall curves pool them over a window:
-    # windowed_test_quality); accuracy and recall pooled over all iterations and seeds.
+    # windowed_test_quality); accuracy and recall pooled over all iterations and seeds (recall left
+    # out where no judged pair was truly k-step).
     for name in ("test_correct", "test_considered", "test_hits", "test_positives"):
         if name in flat:
             out["curves"][name + "_per_seed"] = flat[name].tolist()
@@ -339,7 +340,9 @@ def curve(x, per_seed) -> Dict[str, list]:
 def windowed_test_quality(curves: Mapping[str, Any], metric: str, window: int) -> Optional[np.ndarray]:
     """A TEST's accuracy or recall per seed and iteration, pooled over a trailing window of
     ``window`` iterations (the counts summed, then divided: hid.TEST_QUALITY_COUNTS); NaN where
-    the window judged no pair.  None if the run has no TEST counts."""
+    the window judged no pair.  None if the run has no TEST counts.  Unlike :func:`smooth`,
+    which pads a curve with its first value, the first windows are partial: a sum of counts
+    is exact there, where padding would weigh the first iteration several times."""
     num, den = hid.TEST_QUALITY_COUNTS[metric]
     if num + "_per_seed" not in curves or den + "_per_seed" not in curves:
         return None

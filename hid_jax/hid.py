@@ -277,8 +277,9 @@ def store_accepted(env: GoalEnv, buffer: replay.ItemBuffer, cands: Candidates, p
     """Add the usable candidates that ``passed`` the TEST to the HID buffer; report TEST metrics.
 
     ``slot_per_k``: PCHID's B_1..B_K (slot k - 1); otherwise PEHID's one merged slot.
-    Where the env knows true distances (``steps_to``), accuracy and recall against
-    ground truth over the k >= 2 candidates are reported too.  ``tested_fraction``: the
+    Where the env knows true distances (``steps_to``), the TEST's counts against ground truth
+    over the k >= 2 candidates are reported too (:func:`test_quality`; ratios only once pooled:
+    :func:`pooled_test_quality`).  ``tested_fraction``: the
     Interaction TEST's ``fraction``, to report the pairs it left untested (``test_untested``).
     """
     usable = cands.valid & ~cands.trivial

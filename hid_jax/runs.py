@@ -341,7 +341,9 @@ class MetricsLog:
 
     A JSON line holds method, chunk (evaluations done), episodes, env_steps, the eval
     success (mean, std, per seed), the mean of every training metric of the chunk
-    (``train_<name>``, e.g. ``train_return_mean`` / ``k_mean`` for the last K) and wall_s
+    (``train_<name>``, e.g. ``train_return_mean`` / ``k_mean`` for the last K; the TEST's
+    ``train_test_accuracy`` / ``train_test_recall`` are pooled from the chunk's counts instead,
+    None where it judged nothing: ``hid.pooled_test_quality``) and wall_s
     (training time of this method, carried over a resume), and the seed mean of any other
     ``eval_<name>`` figure of the chunk.  Thread-safe: several methods
     may share one run folder.  ``tensorboard=True`` also writes scalars to RUN_DIR/tb/METHOD.

@@ -177,6 +177,9 @@ def test_test_quality_pools_counts_where_a_batch_judged_nothing(tmp_path):
     np.testing.assert_allclose(common.windowed_test_quality(curves, "test_recall", window=1),
                                [[np.nan, 1.0, 1.0], [np.nan, np.nan, 0.5]])
     assert common.windowed_test_quality({}, "test_accuracy", 2) is None
+    # the first windows are partial sums: the first iteration's counts are not repeated
+    first = {"test_correct_per_seed": [[1, 4]], "test_considered_per_seed": [[2, 4]]}
+    np.testing.assert_allclose(common.windowed_test_quality(first, "test_accuracy", window=3), [[1 / 2, 5 / 6]])
     c = common.curve([1, 2, 3], acc)  # seeds without a value are left out; none at all -> None
     assert c["mean"][0] is None and c["std"][0] is None
     assert c["mean"][1] == 0.75 and c["std"][1] == 0.0

@@ -65,17 +65,22 @@ def test_buffer_data_is_the_runs_final_hid_buffer(tmp_path):
     final = runs.read_metrics(run)[-1]["eval_success_per_seed"]
     for seed in (0, 1):
         vin_supervised.main(["--size", "8", "--policy", "run", "--run", str(run), "--seed-index", str(seed),
-                             "--eval-maps", "10", "--test-maps", "3", "--test-k", "3", "--out", str(out)])
+                             "--eval-maps", "10", "--test-maps", "3", "--out", str(out)])
         r = json.loads(out.read_text())
         assert r["eval_success"] == pytest.approx(final[seed]) and r["losses"] == []
-        assert [q["epsilon"] for q in r["interaction_test"]] == [1.0, 0.1]
+        assert [q["epsilon"] for q in r["interaction_test"]] == [1.0, 0.1] and r["interaction_test"][0]["pairs"] > 0
+        assert "data" not in r["args"] and r["args"]["test_k"] == 5  # the run's k_max (PCHID-5)
+    a, b = (vin_supervised.run_hid_params(str(run), "PCHID ground truth", s, size=8)[0] for s in (0, 1))
+    assert not all(np.array_equal(x, y) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))  # seeds differ
+    with pytest.raises(SystemExit):  # nothing is trained: training options are refused, not ignored
+        vin_supervised.main(["--size", "8", "--policy", "run", "--run", str(run), "--steps", "5", "--out", str(out)])
     with pytest.raises(SystemExit, match="trained on 8x8"):
         vin_supervised.run_buffer_items(str(run), "PCHID ground truth", 0, size=16)
 
 
 def test_interaction_test_probe_against_known_policies():
     """The TEST probe: an optimal (BFS) policy makes the Interaction TEST exact; any policy keeps
-    every true k-step pair, and a policy that never moves also keeps the shorter ones it fails."""
+    every true k-step pair, and a blind one (always north) also keeps some shorter ones it fails."""
     import jax
     import envs
     from tests.test_hid_core import oracle_policy, stay_policy
@@ -93,6 +98,7 @@ def test_interaction_test_probe_against_known_policies():
     q = vin_supervised.interaction_test_quality(env, stay_policy, None, maps=30, k_max=3, key=jax.random.key(0),
                                                 epsilon=1.0)
     cells = q["by_k_and_distance"]
-    assert q["test_recall"] == 1.0 and all(v["accepted"] == v["pairs"] for c, v in cells.items() if c[1] == c[-1])
-    wrong = sum(v["accepted"] for c, v in cells.items() if c[1] != c[-1])
+    k_and_d = {c: tuple(int(x) for x in c[1:].split("_d")) for c in cells}
+    assert q["test_recall"] == 1.0 and all(v["accepted"] == v["pairs"] for c, v in cells.items() if len(set(k_and_d[c])) == 1)
+    wrong = sum(v["accepted"] for c, v in cells.items() if len(set(k_and_d[c])) == 2)
     assert wrong > 0 and abs(q["test_accuracy"] - (1 - wrong / q["pairs"])) < 1e-9
