@@ -48,7 +48,7 @@ from envs.gridworld import UNREACHABLE, bfs_distances, neighbour_values
 from hid_jax import hid as hidlib
 from hid_jax import replay, runs
 from hid_jax.networks import VIN
-from hid_jax.rollout import collect_episodes, first_success_step
+from hid_jax.rollout import collect_episodes, epsilon_greedy, first_success_step
 
 BUCKETS = ((1, 3), (4, 5), (6, 8), (9, 12), (13, 10_000))
 
@@ -130,13 +130,7 @@ def interaction_test_quality(env, greedy, params, maps: int, k_max: int, key: ja
     of one episode per fresh map (behaviour: ``greedy`` with probability 1 - ``epsilon``, else a
     random action), over the k >= 2 pairs as ``hid.store_accepted`` reports them; plus the
     candidates per (k, true distance) and how many of them the TEST accepted."""
-    n_act = env.spec.action_space.n
-
-    def behaviour(prm, obs, k):
-        k_coin, k_act = jax.random.split(k)
-        explore = jax.random.uniform(k_coin, obs["position"].shape[:1]) < epsilon
-        return jnp.where(explore, jax.random.randint(k_act, explore.shape, 0, n_act), greedy(prm, obs, None))
-
+    behaviour = epsilon_greedy(greedy, epsilon, env.spec.action_space.n)
     k_eps, k_test = jax.random.split(key)
     episodes = jax.jit(lambda k: collect_episodes(env, behaviour, params, k, maps))(k_eps)
     cands = hidlib.make_candidates(env, episodes, k_max, jnp.int32(k_max))

@@ -32,7 +32,7 @@ from envs.core import Discrete, GoalEnv, State
 from hid_jax import hid as hidlib
 from hid_jax import losses, replay
 from hid_jax.networks import Embedding, make_network
-from hid_jax.rollout import collect_episodes, first_success_step
+from hid_jax.rollout import collect_episodes, epsilon_greedy, first_success_step
 from hid_jax.training import Trainer, chunked_trainer, run  # noqa: F401  (the shared chunk loop, re-exported)
 
 RL_CHOICES = ("dqn", "none")
@@ -153,18 +153,6 @@ def _greedy(apply_scores):
     return policy
 
 
-def _epsilon_greedy(apply_scores, epsilon, num_actions):
-    def policy(params, obs, key):
-        scores = apply_scores(params, obs)
-        k_coin, k_rand = jax.random.split(key)
-        b = scores.shape[0]
-        random_action = jax.random.randint(k_rand, (b,), 0, num_actions)
-        explore = jax.random.uniform(k_coin, (b,)) < epsilon
-        return jnp.where(explore, random_action, jnp.argmax(scores, axis=-1)).astype(jnp.int32)
-
-    return policy
-
-
 def make_train(env: GoalEnv, config: DiscreteConfig, eval_states: Optional[State] = None,
                eval_budget: Optional[jax.Array] = None, eval_steps: Optional[int] = None) -> Trainer:
     """Build ``init(key)`` and ``chunk(runner)`` for ``config`` on ``env``.
@@ -209,8 +197,8 @@ def make_train(env: GoalEnv, config: DiscreteConfig, eval_states: Optional[State
             q = average_scores(q, net.apply(hid_params, obs), c.hid_weight, c.average_outputs)
         return q
 
-    behaviour = _epsilon_greedy(act_scores, c.epsilon, n_act)
     greedy_act = _greedy(act_scores)
+    behaviour = epsilon_greedy(greedy_act, c.epsilon, n_act)
     greedy_hid = _greedy(lambda bundle, obs: hid_logits(bundle[0], bundle[1], obs))
 
     # ---------------------------------------------------------------- init

@@ -69,6 +69,20 @@ class Episodes:
         return jnp.sum(self.reward * self.valid_steps(), axis=1)
 
 
+def epsilon_greedy(greedy: Policy, epsilon, num_actions: int) -> Policy:
+    """Discrete-action behaviour: a uniformly random action with probability ``epsilon``, else
+    the action of ``greedy`` (a deterministic policy: it is given no key)."""
+    def policy(params, obs, key):
+        action = greedy(params, obs, None)
+        k_coin, k_rand = jax.random.split(key)
+        b = action.shape[0]
+        random_action = jax.random.randint(k_rand, (b,), 0, num_actions)
+        explore = jax.random.uniform(k_coin, (b,)) < epsilon
+        return jnp.where(explore, random_action, action).astype(jnp.int32)
+
+    return policy
+
+
 def goal_free_obs(observation: jax.Array, achieved: jax.Array, goal: jax.Array) -> Dict[str, jax.Array]:
     """The observation dict of a stored state relabelled to ``goal``, for envs that
     ``stores_observations`` (the goal enters only as ``desired_goal``)."""
