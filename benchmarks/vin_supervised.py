@@ -253,6 +253,8 @@ def main(argv=None):
             print(f"note: {a.method} acts with its Q-net; this scores its HID net alone (what its TEST rolls)")
     else:
         params, n_rows, per_k, losses = train_on_data(env, net, a)
+    # seconds to train the VIN on --data (data preparation included), or to load --run's checkpoint
+    prepare_s = round(time.time() - start, 1)
     a.eval_maps = 1000 if a.eval_maps is None else a.eval_maps
     a.test_k = 5 if a.test_k is None else a.test_k
     ev = env.evaluation_set(a.eval_maps)
@@ -264,7 +266,8 @@ def main(argv=None):
     by = success_by_distance(n, success[None].astype(np.float64), BUCKETS)
     result = {"device": runs.device_description(), "jax": jax.__version__, "date": time.strftime("%Y-%m-%d"),
               "args": vars(a), "pairs": int(n_rows), "pairs_per_k": per_k, "losses": losses, "eval_success": float(success.mean()),
-              "by_distance": by, "train_s": round(time.time() - start, 1)}
+              "by_distance": by,
+              ("load_s" if a.policy == "run" else "train_s"): prepare_s, "eval_s": round(time.time() - start - prepare_s, 1)}
     print(f"pairs {n_rows}  eval success {success.mean():.3f}")
     for k, v in by.items():
         print(f"  n {k}: maps {v['maps']}  success {v['success']:.3f}")

@@ -36,9 +36,11 @@ METHODS: Dict[str, dict] = {
     # Fig. 3b-d: PCHID alone with each TEST
     "PCHID ground truth": dict(rl="none", test="ground_truth", **PCHID5),
     "PCHID interaction": dict(rl="none", test="interaction", **PCHID5),
-    "PCHID RND 0.25": dict(rl="none", test="rnd", rnd_threshold=0.25, **PCHID5),
-    "PCHID RND 0.275": dict(rl="none", test="rnd", rnd_threshold=0.275, **PCHID5),
-    "PCHID RND 0.30": dict(rl="none", test="rnd", rnd_threshold=0.30, **PCHID5),
+    # RND thresholds are multiples of each predictor's running training loss (hid.rnd_test): the
+    # paper's 0.25 / 0.275 / 0.30 are on a scale it does not give, so Fig. 3c-d sweep ours
+    "PCHID RND 5": dict(rl="none", test="rnd", rnd_threshold=5.0, **PCHID5),
+    "PCHID RND 10": dict(rl="none", test="rnd", rnd_threshold=10.0, **PCHID5),
+    "PCHID RND 20": dict(rl="none", test="rnd", rnd_threshold=20.0, **PCHID5),
     "PCHID 1-step": dict(rl="none", hid="pchid", k_max=1, test="one_step"),
     # Fig. 5a: combination strategies with DQN+HER (averaging is PCHID-5+HER above)
     "PCHID-5+HER joint": dict(rl="dqn", her_prob=0.8, combine="joint", **PCHID5),
@@ -55,18 +57,18 @@ FIGURES = {
     },
     "Fig 3b: TEST functions": {
         "file": "fig3b_tests.png", "metric": "eval_success",
-        "methods": ["PCHID ground truth", "PCHID interaction", "PCHID RND 0.275", "PCHID 1-step"],
-        "reference": {"PCHID ground truth": 0.55, "PCHID interaction": 0.49, "PCHID RND 0.275": 0.37,
+        "methods": ["PCHID ground truth", "PCHID interaction", "PCHID RND 10", "PCHID 1-step"],
+        "reference": {"PCHID ground truth": 0.55, "PCHID interaction": 0.49, "PCHID RND 10": 0.37,
                       "PCHID 1-step": 0.31},
     },
     "Fig 3c: TEST accuracy": {
         "file": "fig3c_test_accuracy.png", "metric": "test_accuracy", "smooth": 20,
-        "methods": ["PCHID RND 0.25", "PCHID RND 0.275", "PCHID RND 0.30", "PCHID interaction"],
+        "methods": ["PCHID RND 5", "PCHID RND 10", "PCHID RND 20", "PCHID interaction"],
         "reference": {"PCHID interaction": 0.99},
     },
     "Fig 3d: TEST recall": {
         "file": "fig3d_test_recall.png", "metric": "test_recall", "smooth": 20,
-        "methods": ["PCHID RND 0.25", "PCHID RND 0.275", "PCHID RND 0.30", "PCHID interaction"],
+        "methods": ["PCHID RND 5", "PCHID RND 10", "PCHID RND 20", "PCHID interaction"],
     },
     "Fig 5a: combination strategies": {
         "file": "fig5a_combination.png", "metric": "eval_success",

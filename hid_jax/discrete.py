@@ -75,9 +75,11 @@ class DiscreteConfig(hidlib.MethodFlags):
     hid_sampling: str = "items"  # PCHID's B_1..B_K: "items" uniform over their union, "slots" each B_k alike
     k_growth_threshold: float = 0.03
     k_growth_window: int = 100
-    # --- RND TEST
-    rnd_threshold: float = 0.275
+    # --- RND TEST (hid.rnd_*): keep a k-step pair whose novelty is above rnd_threshold times its
+    # predictor's running training loss; the paper's thresholds (0.25-0.30) are on a scale it does not give
+    rnd_threshold: float = 10.0
     rnd_lr: float = 1e-3
+    rnd_input: str = "goal_offset"  # what the RND nets see of a pair: hid.RND_INPUTS
     # --- networks
     hidden: Tuple[int, ...] = (256,)
     vin_conv: str = "auto"  # VIN convolution implementation, see hid_jax.networks.conv3x3
@@ -103,6 +105,13 @@ class DiscreteConfig(hidlib.MethodFlags):
             bad("vin_conv", f"must be one of {VIN_CONVS}")
         if self.average_outputs not in AVERAGE_OUTPUTS:
             bad("average_outputs", f"must be one of {AVERAGE_OUTPUTS}")
+        if self.rnd_input not in hidlib.RND_INPUTS:
+            bad("rnd_input", f"must be one of {hidlib.RND_INPUTS}")
+        if self.uses_hid and self.test == "rnd":
+            if self.k_max < 2:
+                bad("k_max", "must be >= 2 with test='rnd' (it judges the k >= 2 pairs)")
+            if not self.rnd_threshold > 0:
+                bad("rnd_threshold", "must be > 0 (a multiple of the predictor's running loss)")
 
 
 @struct.dataclass
@@ -114,9 +123,7 @@ class Runner:
     q_opt: Any
     hid_params: Any
     hid_opt: Any
-    rnd_target: Any
-    rnd_params: Any
-    rnd_opt: Any
+    rnd: Optional[hidlib.RNDNets]
     replay: Any
     hid_buffer: Any
     schedule: hidlib.KSchedule
@@ -203,14 +210,14 @@ def make_train(env: GoalEnv, config: DiscreteConfig, eval_states: Optional[State
 
     # ---------------------------------------------------------------- init
     def init(key: jax.Array) -> Runner:
-        k_q, k_hid, k_rt, k_rp, k_ep, key = jax.random.split(key, 6)
+        k_q, k_hid, k_rnd, _, k_ep, key = jax.random.split(key, 6)  # six: the other streams as before
         example = env.reset(jax.random.key(0))
         example_obs = jax.tree.map(lambda x: x[None], example.obs)
         q_params = net.init(k_q, example_obs)
         hid_params = net.init(k_hid, example_obs) if (c.uses_hid and not c.shared_network) else None
         rnd_on = c.uses_hid and c.test == "rnd"
-        rnd_target = embed.init(k_rt, example_obs) if rnd_on else None
-        rnd_params = embed.init(k_rp, example_obs) if rnd_on else None
+        rnd = (hidlib.rnd_init(embed, rnd_tx, k_rnd, hidlib.rnd_features(example_obs, c.rnd_input), c.k_max)
+               if rnd_on else None)
         example_eps = jax.eval_shape(lambda k: collect_episodes(env, behaviour, (q_params, hid_params), k, 1),
                                      k_ep)  # shapes only: nothing traced into the program
         return Runner(
@@ -219,9 +226,7 @@ def make_train(env: GoalEnv, config: DiscreteConfig, eval_states: Optional[State
             q_opt=q_tx.init(q_params) if c.uses_rl else None,
             hid_params=hid_params,
             hid_opt=hid_tx.init(hid_params) if hid_params is not None else None,
-            rnd_target=rnd_target,
-            rnd_params=rnd_params,
-            rnd_opt=rnd_tx.init(rnd_params) if rnd_on else None,
+            rnd=rnd,
             replay=replay.episode_replay_init(example_eps, replay_episodes) if c.uses_rl else None,
             hid_buffer=(replay.item_buffer_init(hidlib.hid_item_shapes(env, example_eps), num_slots, c.hid_buffer_size)
                         if c.uses_hid else None),
@@ -235,7 +240,8 @@ def make_train(env: GoalEnv, config: DiscreteConfig, eval_states: Optional[State
     def relabel_and_test(runner: Runner, episodes, key):
         novelty = None
         if c.test == "rnd":
-            novelty = lambda obs: hidlib.rnd_novelty(embed.apply, runner.rnd_target, runner.rnd_params, obs)
+            novelty = lambda obs, k: hidlib.rnd_relative_novelty(
+                embed.apply, runner.rnd, hidlib.rnd_features(obs, c.rnd_input), k)
         return hidlib.relabel_test_store(env, runner.hid_buffer, episodes, runner.schedule.k, key, test=c.test,
                                          k_max=c.k_max, slot_per_k=pchid, greedy=greedy_hid,
                                          params=(runner.q_params, runner.hid_params), test_fraction=c.test_fraction,
@@ -262,9 +268,6 @@ def make_train(env: GoalEnv, config: DiscreteConfig, eval_states: Optional[State
 
     def hid_loss_fn(hid_params, obs, action, valid):
         return losses.hid_cross_entropy(net.apply(hid_params, obs), action, valid)
-
-    def rnd_loss_fn(rnd_params, rnd_target, obs, valid):
-        return losses.masked_mean(hidlib.rnd_novelty(embed.apply, rnd_target, rnd_params, obs), valid)
 
     def gradient_step(runner: Runner, key):
         k_rl, k_hid = jax.random.split(key)
@@ -297,10 +300,9 @@ def make_train(env: GoalEnv, config: DiscreteConfig, eval_states: Optional[State
             updates, hid_opt = hid_tx.update(grads, runner.hid_opt, runner.hid_params)
             runner = runner.replace(hid_params=optax.apply_updates(runner.hid_params, updates), hid_opt=hid_opt)
         if c.uses_hid and c.test == "rnd":
-            rl, grads = jax.value_and_grad(rnd_loss_fn)(runner.rnd_params, runner.rnd_target, hid_obs, valid)
-            updates, rnd_opt = rnd_tx.update(grads, runner.rnd_opt, runner.rnd_params)
-            runner = runner.replace(rnd_params=optax.apply_updates(runner.rnd_params, updates), rnd_opt=rnd_opt)
-            metrics["rnd_loss"] = rl
+            rnd, metrics["rnd_loss"] = hidlib.rnd_train_step(
+                embed.apply, rnd_tx, runner.rnd, hidlib.rnd_features(hid_obs, c.rnd_input), items["k"], valid)
+            runner = runner.replace(rnd=rnd)
         if c.uses_hid:
             metrics["hid_loss"] = hid_loss
             if pchid:

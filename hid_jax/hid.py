@@ -7,9 +7,10 @@ A TEST decides whether the pair really *needs* k steps (the paper's TEST(k, s_t,
 * ``interaction``: restore s_t, set goal g', roll the current greedy policy for up
   to k - 1 steps; keep the pair only if the goal is not reached sooner.  All
   candidates at once: batched ``env.restore`` under ``vmap``.
-* ``rnd``: a fixed random target net and a predictor trained on the pairs already
-  accepted; a k >= 2 pair is kept when its novelty (prediction error) is above a
-  threshold, i.e. it is unlike what shorter horizons have taught.
+* ``rnd``: a fixed random target net and, per horizon k, a predictor trained on the
+  stored pairs with fewer steps; a k-step pair is kept when its novelty (prediction
+  error) is above a threshold times that predictor's running training loss, i.e. it
+  is unlike what the shorter horizons have taught.
 * ``ground_truth``: the env's true shortest distance equals k (GridWorld BFS,
   BitFlip Hamming distance).
 * ``one_step``: keep k = 1 only (the plain 1-step HID baseline).
@@ -26,10 +27,12 @@ from typing import Any, Callable, ClassVar, Dict, Optional, Tuple, Union
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 from flax import struct
 
 from envs.core import GoalEnv
 from hid_jax import replay
+from hid_jax.networks import flat_features
 from hid_jax.rollout import Episodes, Policy, first_success_step, goal_free_obs
 
 TESTS = ("interaction", "rnd", "ground_truth", "one_step")
@@ -230,15 +233,99 @@ def one_step_test(cands: Candidates) -> jax.Array:
     return cands.k == 1
 
 
-def rnd_novelty(embed_apply: Callable, target_params: Any, predictor_params: Any, obs: Dict[str, jax.Array]) -> jax.Array:
+# ---- RND TEST
+# What the RND nets see of a pair (s_t, g').  "goal_offset", g' - m(s_t) (what is left to achieve), is
+# the default: on GridWorld's fresh maps the whole observation left true k-step pairs and shorter ones
+# equally novel (ROC AUC 0.45-0.50 for k = 2..5), the offset separated them (AUC 0.98-1.00 with a
+# predictor per horizon; experiments/README.md, "The RND TEST").  "observation": the policy's input.
+RND_INPUTS = ("goal_offset", "observation")
+RND_SCALE_DECAY = 0.99  # running mean of each predictor's training loss: ~100 gradient steps
+
+
+def rnd_features(obs: Dict[str, jax.Array], rnd_input: str = "goal_offset") -> jax.Array:
+    """The RND nets' input rows for observations of pairs (s_t relabelled to g'), as float32."""
+    b = obs["desired_goal"].shape[0]
+    f = lambda x: x.reshape(b, -1).astype(jnp.float32)
+    if rnd_input == "goal_offset":
+        return f(obs["desired_goal"]) - f(obs["achieved_goal"])
+    if rnd_input == "observation":
+        return jnp.concatenate([flat_features(obs)] + ([f(obs["position"])] if "position" in obs else []), axis=-1)
+    raise ValueError(f"rnd_features: unknown rnd_input {rnd_input!r}, expected one of {RND_INPUTS}")
+
+
+@struct.dataclass
+class RNDNets:
+    """The RND TEST's nets: a fixed random target embedding and ``k_max - 1`` predictors stacked on
+    axis 0.  Predictor j - 2 judges the horizon-j pairs and is trained on the stored pairs with k < j:
+    the paper's "after training N_B with 1, 2, ..., k - 1 step pairs, k-step pairs lead to larger
+    output differences".  ``loss_mean / loss_weight`` is each predictor's running mean training loss
+    (a bias-corrected moving average, weight 0 until it has trained): the scale that novelty is
+    measured against, so that a threshold does not depend on the embedding's scale."""
+
+    target: Any
+    predictors: Any
+    opt: Any
+    loss_mean: jax.Array  # (k_max - 1,)
+    loss_weight: jax.Array  # (k_max - 1,)
+
+
+def rnd_init(embed: Any, tx: optax.GradientTransformation, key: jax.Array, example_x: jax.Array,
+             k_max: int) -> RNDNets:
+    """Fresh RND nets for horizons 2..``k_max`` (``embed``: a flax module, e.g. ``networks.Embedding``)."""
+    if k_max < 2:
+        raise ValueError(f"rnd_init: the RND TEST judges k >= 2 pairs, so k_max must be >= 2, got {k_max}")
+    init = embed.init
+    k_target, k_pred = jax.random.split(key)
+    predictors = jax.vmap(lambda k: init(k, example_x))(jax.random.split(k_pred, k_max - 1))
+    zeros = jnp.zeros((k_max - 1,), jnp.float32)
+    return RNDNets(target=init(k_target, example_x), predictors=predictors, opt=tx.init(predictors),
+                   loss_mean=zeros, loss_weight=zeros)
+
+
+def rnd_novelty(embed_apply: Callable, target_params: Any, predictor_params: Any, x: jax.Array) -> jax.Array:
     """Per-row RND novelty: mean squared error between predictor and fixed target embeddings."""
-    target = jax.lax.stop_gradient(embed_apply(target_params, obs))
-    return jnp.mean((embed_apply(predictor_params, obs) - target) ** 2, axis=-1)
+    target = jax.lax.stop_gradient(embed_apply(target_params, x))
+    return jnp.mean((embed_apply(predictor_params, x) - target) ** 2, axis=-1)
 
 
-def rnd_test(novelty: jax.Array, cands: Candidates, threshold: float) -> jax.Array:
-    """k = 1 pairs are kept; a k >= 2 pair is kept when its novelty exceeds ``threshold``."""
-    return (cands.k == 1) | (novelty > threshold)
+def rnd_relative_novelty(embed_apply: Callable, nets: RNDNets, x: jax.Array, k: jax.Array) -> jax.Array:
+    """Each row's novelty under its horizon's predictor, over that predictor's running training loss
+    (0 for k = 1 rows and for a predictor that has not trained yet: nothing is novel to it)."""
+    per_predictor = jax.vmap(lambda p: rnd_novelty(embed_apply, nets.target, p, x))(nets.predictors)  # (J, N)
+    j = jnp.clip(k - 2, 0, per_predictor.shape[0] - 1)
+    novelty = jnp.take_along_axis(per_predictor, j[None], axis=0)[0]
+    trained = nets.loss_weight[j] > 0
+    scale = jnp.where(trained, nets.loss_mean[j] / jnp.where(trained, nets.loss_weight[j], 1.0), 1.0)
+    return jnp.where(trained & (k >= 2), novelty / jnp.maximum(scale, 1e-12), 0.0)
+
+
+def rnd_train_step(embed_apply: Callable, tx: optax.GradientTransformation, nets: RNDNets, x: jax.Array, k: jax.Array,
+                   valid: jax.Array) -> Tuple[RNDNets, jax.Array]:
+    """One optimiser step of every predictor on the batch rows it learns from (predictor j - 2:
+    valid rows with k < j), and its running loss; returns the mean loss over predictors with rows."""
+    horizons = jnp.arange(2, nets.loss_mean.shape[0] + 2)
+    rows = valid[None, :] & (k[None, :] < horizons[:, None])  # (J, N)
+    has_rows = rows.any(axis=1)
+
+    def loss_fn(predictors):
+        per = jax.vmap(lambda p: rnd_novelty(embed_apply, nets.target, p, x))(predictors)  # (J, N)
+        per_predictor = jnp.sum(per * rows, 1) / jnp.maximum(jnp.sum(rows, 1), 1)
+        return jnp.sum(per_predictor), per_predictor  # independent predictors: the sum's gradients are theirs
+
+    (_, losses_j), grads = jax.value_and_grad(loss_fn, has_aux=True)(nets.predictors)
+    updates, opt = tx.update(grads, nets.opt, nets.predictors)
+    d = RND_SCALE_DECAY
+    nets = nets.replace(
+        predictors=optax.apply_updates(nets.predictors, updates), opt=opt,
+        loss_mean=jnp.where(has_rows, d * nets.loss_mean + (1 - d) * losses_j, nets.loss_mean),
+        loss_weight=jnp.where(has_rows, d * nets.loss_weight + (1 - d), nets.loss_weight))
+    return nets, jnp.sum(losses_j * has_rows) / jnp.maximum(jnp.sum(has_rows), 1)
+
+
+def rnd_test(relative_novelty: jax.Array, cands: Candidates, threshold: float) -> jax.Array:
+    """k = 1 pairs are kept; a k >= 2 pair is kept when its novelty exceeds ``threshold`` times its
+    predictor's running training loss (:func:`rnd_relative_novelty`)."""
+    return (cands.k == 1) | (relative_novelty > threshold)
 
 
 # Each TEST quality ratio as (numerator, denominator) of test_quality's counts.  Only counts are
@@ -300,13 +387,13 @@ def store_accepted(env: GoalEnv, buffer: replay.ItemBuffer, cands: Candidates, p
 def relabel_test_store(env: GoalEnv, buffer: replay.ItemBuffer, episodes: Episodes, k_active: jax.Array,
                        key: jax.Array, *, test: str, k_max: int, slot_per_k: bool,
                        greedy: Optional[Policy] = None, params: Any = None, test_fraction: float = 1.0,
-                       novelty: Optional[Callable[[Dict[str, jax.Array]], jax.Array]] = None,
+                       novelty: Optional[Callable[[Dict[str, jax.Array], jax.Array], jax.Array]] = None,
                        rnd_threshold: float = 0.0) -> Tuple[replay.ItemBuffer, Dict[str, jax.Array]]:
     """One iteration's HID data, as every trainer makes it: the k-step candidates of ``episodes``
     (k <= ``k_active``), ``test`` on them, the accepted ones into ``buffer`` (:func:`store_accepted`).
 
-    ``greedy`` / ``params``: the policy the Interaction TEST rolls; ``novelty``: the RND TEST's
-    per-row novelty of candidate observations (:func:`rnd_novelty` with its nets bound).
+    ``greedy`` / ``params``: the policy the Interaction TEST rolls; ``novelty(obs, k)``: the RND TEST's
+    per-row relative novelty of candidate observations (:func:`rnd_relative_novelty` with its nets bound).
     """
     cands = make_candidates(env, episodes, k_max, k_active)
     if test == "interaction":
@@ -316,7 +403,7 @@ def relabel_test_store(env: GoalEnv, buffer: replay.ItemBuffer, episodes: Episod
     elif test == "rnd":
         if novelty is None:
             raise ValueError("relabel_test_store: test='rnd' needs novelty (the RND nets)")
-        passed = rnd_test(novelty(candidate_obs(env, cands)), cands, rnd_threshold)
+        passed = rnd_test(novelty(candidate_obs(env, cands), cands.k), cands, rnd_threshold)
     elif test == "ground_truth":
         passed = ground_truth_test(env, cands)
     elif test == "one_step":

@@ -114,16 +114,14 @@ class VIN(nn.Module):
 
 
 class Embedding(nn.Module):
-    """MLP embedding used by the RND TEST (fixed random target and trained predictor)."""
+    """MLP embedding used by the RND TEST (fixed random target and trained predictors), on the
+    feature rows of ``hid.rnd_features``."""
 
     features: int = 32
     hidden: Sequence[int] = (256, 256)
 
     @nn.compact
-    def __call__(self, obs: Obs) -> jax.Array:
-        x = flat_features(obs)
-        if "position" in obs:
-            x = jnp.concatenate([x, obs["position"].astype(jnp.float32)], axis=-1)
+    def __call__(self, x: jax.Array) -> jax.Array:
         for width in self.hidden:
             x = nn.relu(nn.Dense(width)(x))
         return nn.Dense(self.features)(x)

@@ -348,33 +348,50 @@ def test_k_schedule_ignores_losses_of_empty_batches():
     assert int(sched.k) == 2
 
 
-def test_rnd_novelty_falls_on_seen_inputs():
+def test_rnd_features_offset_and_observation():
+    obs = {"observation": jnp.arange(12.0).reshape(2, 2, 3), "desired_goal": jnp.array([[3, 4], [0, 0]]),
+           "achieved_goal": jnp.array([[1, 1], [2, 5]]), "position": jnp.array([[7, 8], [9, 10]])}
+    np.testing.assert_array_equal(hidlib.rnd_features(obs), [[2, 3], [-2, -5]])  # g' - m(s_t)
+    full = hidlib.rnd_features(obs, "observation")
+    np.testing.assert_array_equal(full[0], [0, 1, 2, 3, 4, 5, 3, 4, 7, 8])
+    with pytest.raises(ValueError, match="rnd_input"):
+        hidlib.rnd_features(obs, "pixels")
+
+
+def test_rnd_predictor_per_horizon_learns_shorter_pairs_and_flags_longer_ones():
+    """Predictor j - 2 trains on rows with k < j only; after training, a horizon-3 row like the
+    training rows is not novel, one unlike them is, relative to the running training loss."""
     import optax
     from hid_jax.networks import Embedding
 
     embed = Embedding(features=8, hidden=(64,))
-    seen = {"observation": jax.random.bernoulli(jax.random.key(0), 0.5, (64, 10)).astype(jnp.float32),
-            "desired_goal": jnp.zeros((64, 2))}
-    unseen = {"observation": jax.random.bernoulli(jax.random.key(1), 0.5, (64, 10)).astype(jnp.float32) + 2.0,
-              "desired_goal": jnp.ones((64, 2)) * 3}
-    target = embed.init(jax.random.key(2), seen)
-    pred = embed.init(jax.random.key(3), seen)
     tx = optax.adam(1e-2)
-    opt = tx.init(pred)
-
-    @jax.jit
-    def step(pred, opt):
-        loss, g = jax.value_and_grad(lambda p: hidlib.rnd_novelty(embed.apply, target, p, seen).mean())(pred)
-        u, opt = tx.update(g, opt)
-        return optax.apply_updates(pred, u), opt, loss
-
+    short = jax.random.uniform(jax.random.key(0), (64, 2), minval=-1.0, maxval=1.0)  # offsets within 1
+    x = jnp.concatenate([short, short * 0 + 10.0])  # and rows far away, but with k = 3: no predictor learns them
+    k = jnp.concatenate([jnp.ones(64, jnp.int32), jnp.full((64,), 3, jnp.int32)])
+    nets = hidlib.rnd_init(embed, tx, jax.random.key(1), x, k_max=3)
+    assert jax.tree.leaves(nets.predictors)[0].shape[0] == 2  # horizons 2 and 3
+    # untrained: no predictor has a loss yet, so nothing is novel and every k >= 2 row is rejected
+    np.testing.assert_array_equal(hidlib.rnd_relative_novelty(embed.apply, nets, x, k), 0.0)
+    step = jax.jit(lambda n: hidlib.rnd_train_step(embed.apply, tx, n, x, k, jnp.ones(128, bool)))
     for _ in range(300):
-        pred, opt, loss = step(pred, opt)
-    n_seen = hidlib.rnd_novelty(embed.apply, target, pred, seen).mean()
-    n_unseen = hidlib.rnd_novelty(embed.apply, target, pred, unseen).mean()
-    assert float(n_seen) < 0.05 * float(n_unseen)
-    cands = hidlib.Candidates(sim=None, goal=None, action=None, k=jnp.array([1, 2, 2]), valid=None, trivial=None)
-    np.testing.assert_array_equal(hidlib.rnd_test(jnp.array([0.0, 0.1, 0.5]), cands, 0.3), [True, False, True])
+        nets, loss = step(nets)
+    assert np.all(np.asarray(nets.loss_weight) > 0)
+    probe_k = jnp.full((4,), 3, jnp.int32)
+    rel_seen = hidlib.rnd_relative_novelty(embed.apply, nets, short[:2].repeat(2, 0), probe_k)
+    rel_far = hidlib.rnd_relative_novelty(embed.apply, nets, jnp.full((4, 2), 10.0), probe_k)
+    assert float(rel_seen.max()) < 1.0 and float(rel_far.min()) > 10.0
+    # k = 1 rows are never novel; the TEST keeps them and the far horizon-3 rows
+    rel = hidlib.rnd_relative_novelty(embed.apply, nets, x, k)
+    np.testing.assert_array_equal(rel[:64], 0.0)
+    cands = hidlib.Candidates(sim=None, goal=None, action=None, k=k, valid=None, trivial=None)
+    assert bool(jnp.all(hidlib.rnd_test(rel, cands, 10.0)))
+    # a valid mask that leaves a predictor no rows keeps its running loss unchanged
+    only_far = jnp.arange(128) >= 64  # k = 3 rows only: predictors 2 and 3 learn from k < 2 / k < 3 rows: none
+    again, _ = hidlib.rnd_train_step(embed.apply, tx, nets, x, k, only_far)
+    np.testing.assert_array_equal(again.loss_mean, nets.loss_mean)
+    with pytest.raises(ValueError, match="k_max must be >= 2"):
+        hidlib.rnd_init(embed, tx, jax.random.key(1), x, k_max=1)
 
 
 def test_trainers_check_the_action_space_and_ground_truth_distances():
