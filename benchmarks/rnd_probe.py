@@ -27,18 +27,16 @@ import numpy as np
 import optax
 
 import envs
+from benchmarks.vin_supervised import random_walk_episodes
 from hid_jax import hid as hidlib
 from hid_jax import runs
 from hid_jax.networks import Embedding
-from hid_jax.rollout import collect_episodes
 
 
 def random_walk_candidates(env, maps: int, k_max: int, key: jax.Array, rnd_input: str):
     """RND features, horizon k and true distance of every usable candidate (valid, not already
     achieved) of one random-action episode on each of ``maps`` fresh maps."""
-    n_act = env.spec.action_space.n
-    walk = lambda params, obs, k: jax.random.randint(k, obs["position"].shape[:1], 0, n_act)
-    episodes = jax.jit(lambda k: collect_episodes(env, walk, None, k, maps))(key)
+    episodes = random_walk_episodes(env, maps, key)
     cands = hidlib.make_candidates(env, episodes, k_max, jnp.int32(k_max))
     usable = np.asarray(cands.valid & ~cands.trivial)
     distance = np.asarray(jax.jit(jax.vmap(env.steps_to))(cands.sim, cands.goal))

@@ -69,13 +69,18 @@ def buffer_items(buf: replay.ItemBuffer):
     return items, [int(c) for c in per_k]
 
 
+def random_walk_episodes(env, maps: int, key: jax.Array):
+    """One random-action episode on each of ``maps`` fresh maps."""
+    n_act = env.spec.action_space.n
+    walk = lambda params, obs, k: jax.random.randint(k, obs["position"].shape[:1], 0, n_act)
+    return jax.jit(lambda k: collect_episodes(env, walk, None, k, maps))(key)
+
+
 def random_walk_pairs(env, maps: int, max_distance: int, key: jax.Array):
     """The ground-truth k-step HID items (k <= ``max_distance``) of one random-action episode on each
     of ``maps`` fresh maps, kept as PCHID keeps them (``hid.relabel_test_store``, B_1..B_K large
     enough for all); and the count per k."""
-    n_act = env.spec.action_space.n
-    walk = lambda params, obs, k: jax.random.randint(k, obs["position"].shape[:1], 0, n_act)
-    episodes = jax.jit(lambda k: collect_episodes(env, walk, None, k, maps))(key)
+    episodes = random_walk_episodes(env, maps, key)
     buf = replay.item_buffer_init(hidlib.hid_item_shapes(env, episodes), max_distance,
                                   maps * env.spec.episode_length)
     # (the ground-truth TEST draws nothing from the key)
