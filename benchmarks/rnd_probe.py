@@ -7,7 +7,8 @@ functions) are trained for ``--steps`` Adam steps of batch ``--batch`` on the gr
 pairs (k <= ``--k-max``) of one random-action episode on each of ``--maps`` maps: what PCHID's
 buffers would hold with a perfect TEST.  Predictor j - 2 learns from the pairs with k < j, as the
 TEST trains it; ``--train-on all`` instead trains every predictor on every pair (one shared
-predictor, the design before 2026-12-17).  The candidates (k >= 2, not already achieved) of one
+predictor: the training rule before 2026-12-17, when the nets also saw the whole observation and
+the threshold was absolute).  The candidates (k >= 2, not already achieved) of one
 random-action episode on each of ``--test-maps`` fresh maps are then scored per horizon k: the ROC
 AUC of the relative novelty for "true distance == k" (0.5: no information), accuracy and recall at
 each of ``--thresholds`` (a pair is kept when its novelty exceeds the threshold times its

@@ -236,8 +236,9 @@ def one_step_test(cands: Candidates) -> jax.Array:
 # ---- RND TEST
 # What the RND nets see of a pair (s_t, g').  "goal_offset", g' - m(s_t) (what is left to achieve), is
 # the default: on GridWorld's fresh maps the whole observation left true k-step pairs and shorter ones
-# equally novel (ROC AUC 0.45-0.50 for k = 2..5), the offset separated them (AUC 0.98-1.00 with a
-# predictor per horizon; experiments/README.md, "The RND TEST").  "observation": the policy's input.
+# equally novel (ROC AUC 0.49-0.53 for k = 2..5), the offset separated them (AUC 0.95-1.00 with a
+# predictor per horizon; benchmarks/rnd_probe.py, experiments/README.md "The RND TEST").
+# "observation": the policy's input.
 RND_INPUTS = ("goal_offset", "observation")
 RND_SCALE_DECAY = 0.99  # running mean of each predictor's training loss: ~100 gradient steps
 
@@ -309,11 +310,13 @@ def rnd_train_step(embed_apply: Callable, tx: optax.GradientTransformation, nets
 
     def loss_fn(predictors):
         per = jax.vmap(lambda p: rnd_novelty(embed_apply, nets.target, p, x))(predictors)  # (J, N)
-        per_predictor = jnp.sum(per * rows, 1) / jnp.maximum(jnp.sum(rows, 1), 1)
+        per_predictor = jnp.sum(jnp.where(rows, per, 0.0), 1) / jnp.maximum(jnp.sum(rows, 1), 1)
         return jnp.sum(per_predictor), per_predictor  # independent predictors: the sum's gradients are theirs
 
     (_, losses_j), grads = jax.value_and_grad(loss_fn, has_aux=True)(nets.predictors)
     updates, opt = tx.update(grads, nets.opt, nets.predictors)
+    # A predictor without rows stays put (Adam's momentum would otherwise still move it).
+    updates = jax.tree.map(lambda u: jnp.where(has_rows.reshape((-1,) + (1,) * (u.ndim - 1)), u, 0.0), updates)
     d = RND_SCALE_DECAY
     nets = nets.replace(
         predictors=optax.apply_updates(nets.predictors, updates), opt=opt,

@@ -76,7 +76,8 @@ def test_chunk_does_not_retrace(bitflip5):
     (dict(combine="sum"), "combine"), (dict(rl="none"), "hid"), (dict(her_prob=1.5), "her_prob"),
     (dict(rl="none", hid="pchid", her_prob=0.8), "her_prob"), (dict(k_max=0), "k_max"),
     (dict(num_iterations=10, eval_every=3), "num_iterations"), (dict(hid_sampling="k"), "hid_sampling"),
-    (dict(average_outputs="softmax"), "average_outputs"),
+    (dict(average_outputs="softmax"), "average_outputs"), (dict(rnd_input="pixels"), "rnd_input"),
+    (dict(hid="pchid", test="rnd", k_max=1), "k_max"), (dict(hid="pchid", test="rnd", k_max=2, rnd_threshold=0.0), "rnd_threshold"),
 ])
 def test_bad_config_names_the_field(bitflip5, bad, field):
     with pytest.raises(ValueError, match=field):

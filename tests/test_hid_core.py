@@ -367,29 +367,41 @@ def test_rnd_predictor_per_horizon_learns_shorter_pairs_and_flags_longer_ones():
     embed = Embedding(features=8, hidden=(64,))
     tx = optax.adam(1e-2)
     short = jax.random.uniform(jax.random.key(0), (64, 2), minval=-1.0, maxval=1.0)  # offsets within 1
-    x = jnp.concatenate([short, short * 0 + 10.0])  # and rows far away, but with k = 3: no predictor learns them
-    k = jnp.concatenate([jnp.ones(64, jnp.int32), jnp.full((64,), 3, jnp.int32)])
+    far, mid = jnp.full((64, 2), 10.0), jnp.full((64, 2), -10.0)
+    # k = 3 rows far away, which no predictor learns; k = 2 rows elsewhere, which only horizon 3's learns
+    x = jnp.concatenate([short, far, mid])
+    k = jnp.concatenate([jnp.ones(64, jnp.int32), jnp.full((64,), 3, jnp.int32), jnp.full((64,), 2, jnp.int32)])
     nets = hidlib.rnd_init(embed, tx, jax.random.key(1), x, k_max=3)
     assert jax.tree.leaves(nets.predictors)[0].shape[0] == 2  # horizons 2 and 3
     # untrained: no predictor has a loss yet, so nothing is novel and every k >= 2 row is rejected
     np.testing.assert_array_equal(hidlib.rnd_relative_novelty(embed.apply, nets, x, k), 0.0)
-    step = jax.jit(lambda n: hidlib.rnd_train_step(embed.apply, tx, n, x, k, jnp.ones(128, bool)))
+    step = jax.jit(lambda n: hidlib.rnd_train_step(embed.apply, tx, n, x, k, jnp.ones(192, bool)))
+    first, loss = step(nets)  # after one step the bias-corrected running loss is that step's loss
+    per_predictor = [float(hidlib.rnd_novelty(embed.apply, nets.target, jax.tree.map(lambda p: p[j], nets.predictors),
+                                              x[np.asarray(k) < j + 2]).mean()) for j in range(2)]
+    np.testing.assert_allclose(first.loss_mean / first.loss_weight, per_predictor, rtol=1e-5)
+    nets = first
     for _ in range(300):
         nets, loss = step(nets)
     assert np.all(np.asarray(nets.loss_weight) > 0)
+    # the k = 2 rows: novel to horizon 2's predictor (never trained on them), not to horizon 3's
+    rel_mid = [hidlib.rnd_relative_novelty(embed.apply, nets, mid[:4], jnp.full((4,), j, jnp.int32)) for j in (2, 3)]
+    assert float(rel_mid[0].min()) > 10.0 and float(rel_mid[1].max()) < 1.0
     probe_k = jnp.full((4,), 3, jnp.int32)
     rel_seen = hidlib.rnd_relative_novelty(embed.apply, nets, short[:2].repeat(2, 0), probe_k)
     rel_far = hidlib.rnd_relative_novelty(embed.apply, nets, jnp.full((4, 2), 10.0), probe_k)
-    assert float(rel_seen.max()) < 1.0 and float(rel_far.min()) > 10.0
+    assert float(rel_far.min()) > 1.0 > float(rel_seen.max()) and float(rel_far.min()) > 100 * float(rel_seen.max())
     # k = 1 rows are never novel; the TEST keeps them and the far horizon-3 rows
-    rel = hidlib.rnd_relative_novelty(embed.apply, nets, x, k)
+    rel = hidlib.rnd_relative_novelty(embed.apply, nets, x[:128], k[:128])
     np.testing.assert_array_equal(rel[:64], 0.0)
-    cands = hidlib.Candidates(sim=None, goal=None, action=None, k=k, valid=None, trivial=None)
-    assert bool(jnp.all(hidlib.rnd_test(rel, cands, 10.0)))
-    # a valid mask that leaves a predictor no rows keeps its running loss unchanged
-    only_far = jnp.arange(128) >= 64  # k = 3 rows only: predictors 2 and 3 learn from k < 2 / k < 3 rows: none
+    cands = hidlib.Candidates(sim=None, goal=None, action=None, k=k[:128], valid=None, trivial=None)
+    assert bool(jnp.all(hidlib.rnd_test(rel, cands, 1.0)))
+    # a valid mask that leaves a predictor no rows keeps it and its running loss unchanged
+    only_far = (jnp.arange(192) >= 64) & (jnp.arange(192) < 128)  # k = 3 rows only: no predictor learns them
     again, _ = hidlib.rnd_train_step(embed.apply, tx, nets, x, k, only_far)
     np.testing.assert_array_equal(again.loss_mean, nets.loss_mean)
+    np.testing.assert_array_equal(again.loss_weight, nets.loss_weight)
+    chex.assert_trees_all_equal(again.predictors, nets.predictors)
     with pytest.raises(ValueError, match="k_max must be >= 2"):
         hidlib.rnd_init(embed, tx, jax.random.key(1), x, k_max=1)
 
