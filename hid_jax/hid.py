@@ -296,7 +296,7 @@ def rnd_relative_novelty(embed_apply: Callable, nets: RNDNets, x: jax.Array, k: 
     j = jnp.clip(k - 2, 0, per_predictor.shape[0] - 1)
     novelty = jnp.take_along_axis(per_predictor, j[None], axis=0)[0]
     trained = nets.loss_weight[j] > 0
-    scale = jnp.where(trained, nets.loss_mean[j] / jnp.where(trained, nets.loss_weight[j], 1.0), 1.0)
+    scale = nets.loss_mean[j] / jnp.maximum(nets.loss_weight[j], 1e-12)  # bias-corrected running loss
     return jnp.where(trained & (k >= 2), novelty / jnp.maximum(scale, 1e-12), 0.0)
 
 

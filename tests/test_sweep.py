@@ -66,3 +66,19 @@ def test_identical_configs_stack_too(bitflip5):
     runner = jax.eval_shape(trainer.init, jax.random.key(0))
     assert runner.iteration.shape == (3,) and trainer.stacked_axes == 1
     assert jax.eval_shape(trainer.chunk, runner)[1]["eval_success"].shape == (3,)
+
+
+def test_rnd_thresholds_vmapped_equal_separate_runs(bitflip5):
+    """PCHID RND at two thresholds as one program (as experiments.gridworld's "PCHID RND 5/10/20"):
+    each row trains as it does alone, and the lower threshold keeps more k-step pairs."""
+    rnd = DiscreteConfig(**BASE, rl="none", epsilon=0.5, hid="pchid", test="rnd", k_max=2, k_growth_window=4)
+    configs = [dataclasses.replace(rnd, rnd_threshold=t) for t in (2.0, 50.0)]
+    keys = jax.random.split(jax.random.key(1), 1)
+    _, stacked = run(sweep.vmap_configs(lambda c: make_train(bitflip5, c), configs), keys)
+    per_config = sweep.split(stacked, len(configs))
+    for config, got in zip(configs, per_config):
+        _, alone = run(make_train(bitflip5, config), keys)
+        for name in ("hid_loss", "rnd_loss", "accepted_per_k"):
+            np.testing.assert_allclose(got["train"][name], alone["train"][name], rtol=2e-4, atol=1e-5, err_msg=name)
+    kept = [float(np.sum(c["train"]["accepted_per_k"][..., 1])) for c in per_config]  # k = 2 pairs kept
+    assert kept[0] > kept[1] >= 0, kept
