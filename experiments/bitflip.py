@@ -29,9 +29,12 @@ METHODS: Dict[str, dict] = {
     **{f"HER+{w:.2f}ID": dict(rl="dqn", her_prob=0.8, combine="average", hid_weight=w, **ID)
        for w in (0.10, 0.05, 0.03, 0.01)},
     "ID": dict(rl="none", **ID),
-    # Beyond the paper: k-step HID (PEHID, Interaction TEST) with HER.
+    # Beyond the paper: k-step HID (PEHID) with HER, judged by the Interaction TEST or by the RND
+    # TEST (the paper tries RND on GridWorld only; here the goal offset is the bits still to flip).
     "HER+0.10PEHID": dict(rl="dqn", her_prob=0.8, combine="average", hid_weight=0.1, hid="pehid", k_max=3,
                           test="interaction"),
+    "HER+0.10PEHID RND": dict(rl="dqn", her_prob=0.8, combine="average", hid_weight=0.1, hid="pehid", k_max=3,
+                              test="rnd"),
 }
 FIGURES = {
     "Fig 1a: HER + inverse dynamics": {
