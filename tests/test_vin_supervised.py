@@ -102,3 +102,26 @@ def test_interaction_test_probe_against_known_policies():
     assert q["test_recall"] == 1.0 and all(v["accepted"] == v["pairs"] for c, v in cells.items() if len(set(k_and_d[c])) == 1)
     wrong = sum(v["accepted"] for c, v in cells.items() if len(set(k_and_d[c])) == 2)
     assert wrong > 0 and abs(q["test_accuracy"] - (1 - wrong / q["pairs"])) < 1e-9
+
+
+def test_policy_run_under_joint_training_scores_the_shared_net(tmp_path):
+    """With joint training the HID loss trains the Q-net (one shared network): --policy run must
+    score that net, and reproduce the run's own last evaluation."""
+    import jax
+    import numpy as np
+    import pytest
+
+    from experiments import gridworld
+    from hid_jax import runs
+
+    run, out, method = tmp_path / "run", tmp_path / "v.json", "PCHID-5+HER joint"
+    gridworld.main(["--size", "8", "--episodes", "2", "--eval-every", "2", "--eval-maps", "10", "--seeds", "1",
+                    "--updates-per-episode", "2", "--methods", method, "--checkpoint-every", "1", "--out", str(run)])
+    params, config, _ = vin_supervised.run_hid_params(str(run), method, 0, size=8)
+    runner, _, _ = vin_supervised.run_seed_runner(str(run), method, 0, size=8)
+    assert config.shared_network and jax.tree.leaves(params)
+    for got, want in zip(jax.tree.leaves(params), jax.tree.leaves(runner.q_params)):
+        np.testing.assert_array_equal(got, want)
+    vin_supervised.main(["--size", "8", "--policy", "run", "--run", str(run), "--method", method,
+                         "--eval-maps", "10", "--test-maps", "2", "--out", str(out)])
+    assert json.loads(out.read_text())["eval_success"] == pytest.approx(runs.read_metrics(run)[-1]["eval_success_per_seed"][0])
