@@ -289,10 +289,15 @@ def rnd_novelty(embed_apply: Callable, target_params: Any, predictor_params: Any
     return jnp.mean((embed_apply(predictor_params, x) - target) ** 2, axis=-1)
 
 
+def rnd_novelty_per_predictor(embed_apply: Callable, target_params: Any, predictors: Any, x: jax.Array) -> jax.Array:
+    """(J, N) novelty of every row under each of the J stacked predictors (the target embeds once)."""
+    return jax.vmap(lambda p: rnd_novelty(embed_apply, target_params, p, x))(predictors)
+
+
 def rnd_relative_novelty(embed_apply: Callable, nets: RNDNets, x: jax.Array, k: jax.Array) -> jax.Array:
     """Each row's novelty under its horizon's predictor, over that predictor's running training loss
     (0 for k = 1 rows and for a predictor that has not trained yet: nothing is novel to it)."""
-    per_predictor = jax.vmap(lambda p: rnd_novelty(embed_apply, nets.target, p, x))(nets.predictors)  # (J, N)
+    per_predictor = rnd_novelty_per_predictor(embed_apply, nets.target, nets.predictors, x)
     j = jnp.clip(k - 2, 0, per_predictor.shape[0] - 1)
     novelty = jnp.take_along_axis(per_predictor, j[None], axis=0)[0]
     trained = nets.loss_weight[j] > 0
@@ -309,7 +314,7 @@ def rnd_train_step(embed_apply: Callable, tx: optax.GradientTransformation, nets
     has_rows = rows.any(axis=1)
 
     def loss_fn(predictors):
-        per = jax.vmap(lambda p: rnd_novelty(embed_apply, nets.target, p, x))(predictors)  # (J, N)
+        per = rnd_novelty_per_predictor(embed_apply, nets.target, predictors, x)
         per_predictor = jnp.sum(jnp.where(rows, per, 0.0), 1) / jnp.maximum(jnp.sum(rows, 1), 1)
         return jnp.sum(per_predictor), per_predictor  # independent predictors: the sum's gradients are theirs
 
