@@ -38,13 +38,14 @@ episodes and takes hundreds of gradient steps: once per iteration, a FetchPush r
 256 envs x 200 updates made 60 target updates in 768k env steps and did not learn.
 
 Update-to-data ratio for parallel envs.  The reference cycle collects 38 episodes
-(2 per worker x 19 workers) and then takes 40 gradient steps of 256 transitions:
-about ``40 * 256 / (38 * 50) = 5.4`` sampled transitions per collected transition
-and 40 sequential gradient steps per cycle.  The defaults (``num_envs=38``,
-``updates_per_iteration=40``, ``batch_size=256``) are exactly that cycle.  With
+(2 per worker x 19 workers) and then takes 40 gradient steps whose gradients are
+averaged over the 19 workers' batches of 256: an effective batch of 4,864, about
+``40 * 4864 / (38 * 50) = 102`` sampled transitions per collected transition, and 40
+sequential gradient steps per cycle.  The defaults (``num_envs=38``,
+``updates_per_iteration=40``, ``batch_size=4864``) are that cycle.  With
 thousands of parallel envs, keep ``updates_per_iteration`` at 40 (gradient steps
 are sequential, so they set the wall-clock) and scale ``batch_size`` with
-``num_envs`` to keep the sampled-per-collected ratio near 5 (larger batches are
+``num_envs`` to keep the sampled-per-collected ratio (larger batches are
 almost free on a GPU); the number of gradient steps per env step then falls,
 which is the deliberate trade: as many env steps per second as possible, the
 same data reuse per transition.  ``replay_ratio`` reports the value of a config.
@@ -96,7 +97,7 @@ class ContinuousConfig(MethodFlags):
     gamma: float = 0.98
     actor_lr: float = 1e-3
     critic_lr: float = 1e-3
-    batch_size: int = 256
+    batch_size: int = 4864  # baselines: 256 per worker x 19 workers, gradients averaged
     polyak: float = 0.95
     target_update_every: int = 40  # gradient steps between polyak updates (baselines: one cycle)
     action_l2: float = 1.0
@@ -172,10 +173,11 @@ def normalizer_init(size: int) -> Normalizer:
                       m2=jnp.zeros((size,), jnp.float32))
 
 
-def normalizer_update(norm: Normalizer, x: jax.Array, mask: Optional[jax.Array] = None) -> Normalizer:
-    """Fold the rows of ``x`` (N, D) where ``mask`` (N,) into the statistics."""
+def normalizer_update(norm: Normalizer, x: jax.Array, weight: Optional[jax.Array] = None) -> Normalizer:
+    """Fold the rows of ``x`` (N, D) into the statistics, each counted ``weight`` (N,) times
+    (a bool mask, or non-negative weights; default 1)."""
     x = x.astype(jnp.float32)
-    w = jnp.ones(x.shape[:1], jnp.float32) if mask is None else mask.astype(jnp.float32)
+    w = jnp.ones(x.shape[:1], jnp.float32) if weight is None else weight.astype(jnp.float32)
     n_b = jnp.sum(w)
     safe = jnp.maximum(n_b, 1.0)
     mean_b = jnp.sum(w[:, None] * x, axis=0) / safe
@@ -197,6 +199,10 @@ def normalize(norm: Normalizer, x: jax.Array, clip: float, eps: float) -> jax.Ar
 
 
 # --------------------------------------------------------------------------- networks
+# Glorot-uniform kernels and zero biases, as baselines' HER nets (flax's default is LeCun normal).
+_dense = lambda width: nn.Dense(width, kernel_init=nn.initializers.xavier_uniform())
+
+
 class Actor(nn.Module):
     """ReLU MLP with a tanh head: a unit-scale action in [-1, 1]^A."""
 
@@ -206,8 +212,8 @@ class Actor(nn.Module):
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         for width in self.hidden:
-            x = nn.relu(nn.Dense(width)(x))
-        return jnp.tanh(nn.Dense(self.action_dim)(x))
+            x = nn.relu(_dense(width)(x))
+        return jnp.tanh(_dense(self.action_dim)(x))
 
 
 class Critic(nn.Module):
@@ -219,8 +225,8 @@ class Critic(nn.Module):
     def __call__(self, x: jax.Array, unit_action: jax.Array) -> jax.Array:
         x = jnp.concatenate([x, unit_action], axis=-1)
         for width in self.hidden:
-            x = nn.relu(nn.Dense(width)(x))
-        return nn.Dense(1)(x)[..., 0]
+            x = nn.relu(_dense(width)(x))
+        return _dense(1)(x)[..., 0]
 
 
 # --------------------------------------------------------------------------- trainer
@@ -303,7 +309,9 @@ def make_train(env: GoalEnv, config: ContinuousConfig, eval_key: Optional[jax.Ar
         return from_unit(jnp.where(explore[:, None], random_u, noisy))
 
     def hid_policy(bundle, obs, key):
-        """The deterministic policy that HID trains (the actor when joint): the Interaction TEST's policy."""
+        """The deterministic policy that HID trains (the actor when joint): the Interaction TEST's policy.
+        Under averaged outputs it is the HID net alone: the TEST asks whether HID's own policy
+        already reaches g' sooner (the acting policy also carries the DDPG actor)."""
         del key
         actor, hid_params, obs_norm, goal_norm = bundle
         x = features(obs_norm, goal_norm, obs)
@@ -349,14 +357,20 @@ def make_train(env: GoalEnv, config: ContinuousConfig, eval_key: Optional[jax.Ar
 
     # ---------------------------------------------------------------- normaliser, relabel + TEST
     def update_normalizers(runner: Runner, episodes) -> Runner:
-        """Observation stats from every real state; goal stats from the desired goals and every
-        real achieved goal (the goals HER relabels to)."""
+        """Observation stats from every real state.  Goal stats as baselines' HER: the goals of the
+        transitions the RL updates draw from these episodes (HER-relabelled with ``her_prob``;
+        in expectation, :func:`replay.her_goal_weights`), so far desired goals are not clipped by
+        stats of achieved goals alone; HID alone: the desired goal and every real achieved goal."""
         state_mask = jnp.arange(t_len + 1)[None, :] <= episodes.length[:, None]  # states 0..L
         flat = lambda x: x.reshape(x.shape[0] * x.shape[1], -1)
         obs_norm = normalizer_update(runner.obs_norm, flat(episodes.observations(env)), state_mask.reshape(-1))
+        if c.uses_rl:
+            desired_w, achieved_w = replay.her_goal_weights(episodes.length, t_len, c.her_prob, c.her_strategy)
+        else:
+            desired_w, achieved_w = jnp.ones(episodes.goal.shape[:1]), state_mask
         goals = jnp.concatenate([flat(episodes.achieved), rows(episodes.goal)])
-        mask = jnp.concatenate([state_mask.reshape(-1), jnp.ones(episodes.goal.shape[:1], bool)])
-        return runner.replace(obs_norm=obs_norm, goal_norm=normalizer_update(runner.goal_norm, goals, mask))
+        weight = jnp.concatenate([achieved_w.reshape(-1), desired_w])
+        return runner.replace(obs_norm=obs_norm, goal_norm=normalizer_update(runner.goal_norm, goals, weight))
 
     def relabel_and_test(runner: Runner, episodes, key):
         return hidlib.relabel_test_store(env, runner.hid_buffer, episodes, runner.schedule.k, key, test=c.test,

@@ -114,6 +114,32 @@ def episode_replay_sample(buf: EpisodeReplay, env: GoalEnv, key: jax.Array, batc
     return shard_batch(out, "batch_size")  # data-parallel gradient steps over several devices
 
 
+def her_goal_weights(length: jax.Array, t_len: int, her_prob: float, strategy: str = "future"
+                     ) -> Tuple[jax.Array, jax.Array]:
+    """The expected goal mix of :func:`episode_replay_sample`'s draws from each episode.
+
+    Returns ``(desired (N,), achieved (N, T + 1))``: how many of ``length`` transitions drawn
+    from an episode have its desired goal, or its achieved goal ``j``, as their (relabelled)
+    goal; each episode's weights sum to its length.  Baselines' HER fits its goal normaliser to
+    such draws from every new episode; these weights are the draws' expectation (no sampling
+    noise, no extra random numbers).
+    """
+    if strategy not in HER_STRATEGIES:
+        raise ValueError(f"HER strategy must be one of {HER_STRATEGIES}, got {strategy!r}")
+    span = length.astype(jnp.float32)[:, None]  # (N, 1)
+    j = jnp.arange(t_len + 1)[None, :]
+    if strategy == "future":
+        # transition t (uniform in [0, L - 1]) relabels to an index uniform in [t + 1, L]:
+        # index j is drawn sum_{t < j} 1 / (L - t) times per L transitions
+        t = jnp.arange(t_len)[None, :]
+        per_t = jnp.where(t < span, 1.0 / jnp.maximum(span - t, 1.0), 0.0)
+        reach = jnp.concatenate([jnp.zeros_like(span), jnp.cumsum(per_t, axis=1)], axis=1)
+        achieved = jnp.where(j <= span, reach, 0.0)
+    else:
+        achieved = jnp.where(j == span, span, 0.0)
+    return (1.0 - her_prob) * span[:, 0], her_prob * achieved
+
+
 # --------------------------------------------------------------------------- flat items
 @struct.dataclass
 class ItemBuffer:

@@ -160,6 +160,35 @@ def test_normalizer_matches_numpy():
     assert float(empty.count) == 0 and np.isfinite(np.asarray(empty.mean)).all()
 
 
+@pytest.mark.parametrize("method", ["DDPG", "DDPG+HER", "HID alone"])
+def test_goal_normaliser_fits_the_goals_training_uses(point, method):
+    """Goal stats as baselines' HER: DDPG's are the desired goals alone; DDPG+HER's mix desired
+    goals (1 - her_prob) with the future achieved goals HER draws; HID alone's are every real
+    achieved goal (the goals it relabels to) and the desired goal.  Checked by brute force."""
+    extra = {"DDPG": {}, "DDPG+HER": HER, "HID alone": dict(rl="none", hid="pehid", k_max=2)}[method]
+    config = ContinuousConfig(**{**BASE, "num_iterations": 1, "eval_every": 1}, **extra)
+    trainer = make_train(point, config)
+    runner, episodes, _ = jax.jit(trainer.stages["collect"])(trainer.init(jax.random.key(0)), jax.random.key(1))
+    achieved, desired, lengths = (np.asarray(x, np.float64) for x in (episodes.achieved, episodes.goal, episodes.length))
+    goals, weights = [], []
+    for e, length in enumerate(lengths.astype(int)):
+        goals.append(desired[e])
+        weights.append({"DDPG": length, "DDPG+HER": 0.2 * length, "HID alone": 1.0}[method])
+        for j in range(length + 1):
+            if method == "HID alone":
+                w = 1.0
+            else:  # transition t draws each later index alike
+                w = 0.8 * sum(1.0 / (length - t) for t in range(j)) if method == "DDPG+HER" else 0.0
+            goals.append(achieved[e, j])
+            weights.append(w)
+    goals, weights = np.array(goals), np.array(weights)
+    mean = np.average(goals, axis=0, weights=weights)
+    std = np.sqrt(np.average((goals - mean) ** 2, axis=0, weights=weights))
+    np.testing.assert_allclose(runner.goal_norm.mean, mean, rtol=1e-4, atol=1e-6)
+    np.testing.assert_allclose(normalizer_std(runner.goal_norm, 1e-8), std, rtol=1e-4)
+    np.testing.assert_allclose(float(runner.goal_norm.count), weights.sum(), rtol=1e-5)
+
+
 # --------------------------------------------------------------------------- training
 @pytest.mark.parametrize("name", list(METHODS))
 def test_method_solves_point_reach(point, name):

@@ -315,6 +315,41 @@ def test_her_relabels_to_future_achieved_goals():
         replay.episode_replay_sample(buf, env, jax.random.key(4), 8, 1.0, strategy="episode")
 
 
+@pytest.mark.parametrize("strategy", ["future", "final"])
+def test_her_goal_weights_are_the_samplers_goal_mix(strategy):
+    """replay.her_goal_weights (the goal normaliser's weights) against the goals that
+    episode_replay_sample really draws, and against a brute-force enumeration."""
+    env = envs.make("BitFlip", n_bits=4, episode_length=5)
+    starts = jax.vmap(env.reset)(jax.random.split(jax.random.key(0), 3))
+    eps = rollout_from(env, lambda p, obs, k: jax.random.randint(k, obs["observation"].shape[:1], 0, 4), None,
+                       jax.random.key(1), starts, 5)
+    eps = eps.replace(length=jnp.array([5, 2, 1], jnp.int32))  # uneven lengths, one of a single step
+    # every goal made unique: achieved goal j of episode e is (e, j, 1, 0), its desired goal (e, 0, 0, 1)
+    e_idx, j_idx = np.meshgrid(np.arange(3), np.arange(6), indexing="ij")
+    achieved = np.stack([e_idx, j_idx, np.ones_like(e_idx), np.zeros_like(e_idx)], -1).astype(np.float32)
+    desired = np.stack([np.arange(3), np.zeros(3), np.zeros(3), np.ones(3)], -1).astype(np.float32)
+    eps = eps.replace(achieved=jnp.asarray(achieved, eps.achieved.dtype), goal=jnp.asarray(desired, eps.goal.dtype))
+    buf = replay.episode_replay_add(replay.episode_replay_init(eps, 3), eps)
+    her_prob, n = 0.8, 60_000
+    goals = np.asarray(replay.episode_replay_sample(buf, env, jax.random.key(2), n, her_prob, strategy).goal)
+    desired_w, achieved_w = replay.her_goal_weights(eps.length, 5, her_prob, strategy)
+    lengths = np.asarray(eps.length)
+    np.testing.assert_allclose(np.asarray(desired_w) + np.asarray(achieved_w).sum(1), lengths, rtol=1e-6)
+    for e in range(3):  # episodes are drawn uniformly, then t uniformly over the episode's L steps
+        share = lambda g: np.mean(np.all(goals == g, axis=1))
+        np.testing.assert_allclose(share(desired[e]), desired_w[e] / lengths[e] / 3, atol=0.006)
+        for j in range(6):
+            np.testing.assert_allclose(share(achieved[e, j]), achieved_w[e, j] / lengths[e] / 3, atol=0.006)
+        # brute force: transition t relabels to each later index alike ("future") or to index L ("final")
+        brute = np.zeros(6)
+        for t in range(lengths[e]):
+            for j in (range(t + 1, lengths[e] + 1) if strategy == "future" else [lengths[e]]):
+                brute[j] += her_prob / (lengths[e] - t if strategy == "future" else 1)
+        np.testing.assert_allclose(achieved_w[e], brute, rtol=1e-5, atol=1e-7)
+    with pytest.raises(ValueError, match="strategy"):
+        replay.her_goal_weights(eps.length, 5, her_prob, "episode")
+
+
 def test_k_schedule_grows_only_when_flat():
     sched = hidlib.k_schedule_init(1, window=10)
     for i in range(100):  # steadily falling loss: never converged
