@@ -189,6 +189,21 @@ def normalizer_update(norm: Normalizer, x: jax.Array, weight: Optional[jax.Array
     return Normalizer(count=n, mean=mean, m2=m2)
 
 
+def episode_normalizer_update(obs_norm: Normalizer, goal_norm: Normalizer, env: GoalEnv, episodes, t_len: int,
+                              goal_weights: Optional[Tuple[jax.Array, jax.Array]] = None
+                              ) -> Tuple[Normalizer, Normalizer]:
+    """Fold a batch of episodes into both normalisers.  Observations: every real state 0..L.
+    Goals: each episode's desired goal and achieved goals ``j`` counted ``goal_weights =
+    (desired (N,), achieved (N, T + 1))`` times; default once each, real states only."""
+    state_mask = jnp.arange(t_len + 1)[None, :] <= episodes.length[:, None]  # states 0..L
+    flat = lambda x: x.reshape(x.shape[0] * x.shape[1], -1)
+    obs_norm = normalizer_update(obs_norm, flat(episodes.observations(env)), state_mask.reshape(-1))
+    desired_w, achieved_w = goal_weights if goal_weights is not None else (jnp.ones(episodes.goal.shape[:1]), state_mask)
+    goals = jnp.concatenate([flat(episodes.achieved), episodes.goal.reshape(episodes.goal.shape[0], -1)])
+    weight = jnp.concatenate([achieved_w.reshape(-1), desired_w])
+    return obs_norm, normalizer_update(goal_norm, goals, weight)
+
+
 def normalizer_std(norm: Normalizer, eps: float) -> jax.Array:
     return jnp.maximum(jnp.sqrt(norm.m2 / jnp.maximum(norm.count, 1.0)), eps)
 
@@ -361,16 +376,9 @@ def make_train(env: GoalEnv, config: ContinuousConfig, eval_key: Optional[jax.Ar
         transitions the RL updates draw from these episodes (HER-relabelled with ``her_prob``;
         in expectation, :func:`replay.her_goal_weights`), so far desired goals are not clipped by
         stats of achieved goals alone; HID alone: the desired goal and every real achieved goal."""
-        state_mask = jnp.arange(t_len + 1)[None, :] <= episodes.length[:, None]  # states 0..L
-        flat = lambda x: x.reshape(x.shape[0] * x.shape[1], -1)
-        obs_norm = normalizer_update(runner.obs_norm, flat(episodes.observations(env)), state_mask.reshape(-1))
-        if c.uses_rl:
-            desired_w, achieved_w = replay.her_goal_weights(episodes.length, t_len, c.her_prob, c.her_strategy)
-        else:
-            desired_w, achieved_w = jnp.ones(episodes.goal.shape[:1]), state_mask
-        goals = jnp.concatenate([flat(episodes.achieved), rows(episodes.goal)])
-        weight = jnp.concatenate([achieved_w.reshape(-1), desired_w])
-        return runner.replace(obs_norm=obs_norm, goal_norm=normalizer_update(runner.goal_norm, goals, weight))
+        her_weights = replay.her_goal_weights(episodes.length, t_len, c.her_prob, c.her_strategy) if c.uses_rl else None
+        obs_norm, goal_norm = episode_normalizer_update(runner.obs_norm, runner.goal_norm, env, episodes, t_len, her_weights)
+        return runner.replace(obs_norm=obs_norm, goal_norm=goal_norm)
 
     def relabel_and_test(runner: Runner, episodes, key):
         return hidlib.relabel_test_store(env, runner.hid_buffer, episodes, runner.schedule.k, key, test=c.test,

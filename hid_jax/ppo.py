@@ -90,8 +90,8 @@ from flax import struct
 from envs.core import Box, GoalEnv
 from hid_jax import hid as hidlib
 from hid_jax import losses, replay
-from hid_jax.continuous import (COMBINE_CHOICES, HID_CHOICES, TEST_CHOICES, Normalizer, normalize,
-                                normalizer_init, normalizer_update)
+from hid_jax.continuous import (COMBINE_CHOICES, HID_CHOICES, TEST_CHOICES, Normalizer, episode_normalizer_update,
+                                normalize, normalizer_init)
 from hid_jax.training import Trainer, chunked_trainer, run  # noqa: F401  (run: same semantics, seeds vmapped)
 from hid_jax.hid import MethodFlags
 from hid_jax.rollout import collect_episodes, rollout_from
@@ -339,12 +339,8 @@ def make_train(env: GoalEnv, config: PPOConfig, eval_key: Optional[jax.Array] = 
     def update_normalizers(runner: Runner, episodes) -> Runner:
         """Observation stats from every real state; goal stats from the desired goals and every
         real achieved goal (the goals HER and HID relabel to)."""
-        state_mask = (jnp.arange(t_len + 1)[None, :] <= episodes.length[:, None]).reshape(-1)
-        flat = lambda x: x.reshape(x.shape[0] * x.shape[1], -1)
-        obs_norm = normalizer_update(runner.obs_norm, flat(episodes.observations(env)), state_mask)
-        goals = jnp.concatenate([flat(episodes.achieved), rows(episodes.goal)])
-        mask = jnp.concatenate([state_mask, jnp.ones(episodes.goal.shape[:1], bool)])
-        return runner.replace(obs_norm=obs_norm, goal_norm=normalizer_update(runner.goal_norm, goals, mask))
+        obs_norm, goal_norm = episode_normalizer_update(runner.obs_norm, runner.goal_norm, env, episodes, t_len)
+        return runner.replace(obs_norm=obs_norm, goal_norm=goal_norm)
 
     def relabel_and_test(runner: Runner, episodes, key):
         return hidlib.relabel_test_store(env, runner.hid_buffer, episodes, runner.schedule.k, key, test=c.test,

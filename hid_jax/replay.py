@@ -73,6 +73,11 @@ class Transitions:
 HER_STRATEGIES = ("future", "final")
 
 
+def _check_her_strategy(strategy: str) -> None:
+    if strategy not in HER_STRATEGIES:
+        raise ValueError(f"HER strategy must be one of {HER_STRATEGIES}, got {strategy!r}")
+
+
 def episode_replay_sample(buf: EpisodeReplay, env: GoalEnv, key: jax.Array, batch: int, her_prob: float,
                           strategy: str = "future") -> Transitions:
     """Sample ``batch`` transitions; with prob ``her_prob`` relabel the goal (HER).
@@ -80,8 +85,7 @@ def episode_replay_sample(buf: EpisodeReplay, env: GoalEnv, key: jax.Array, batc
     ``strategy="future"``: to the achieved goal of a uniformly drawn later state of
     the same episode; ``"final"``: to the episode's last achieved goal.
     """
-    if strategy not in HER_STRATEGIES:
-        raise ValueError(f"HER strategy must be one of {HER_STRATEGIES}, got {strategy!r}")
+    _check_her_strategy(strategy)
     k_ep, k_t, k_f, k_her = jax.random.split(key, 4)
     ep = jax.random.randint(k_ep, (batch,), 0, jnp.maximum(buf.size, 1))
     length = jnp.maximum(buf.data.length[ep], 1)
@@ -124,8 +128,7 @@ def her_goal_weights(length: jax.Array, t_len: int, her_prob: float, strategy: s
     such draws from every new episode; these weights are the draws' expectation (no sampling
     noise, no extra random numbers).
     """
-    if strategy not in HER_STRATEGIES:
-        raise ValueError(f"HER strategy must be one of {HER_STRATEGIES}, got {strategy!r}")
+    _check_her_strategy(strategy)
     span = length.astype(jnp.float32)[:, None]  # (N, 1)
     j = jnp.arange(t_len + 1)[None, :]
     if strategy == "future":
