@@ -55,9 +55,10 @@ def time_stages(task, method_name, exp, overrides, seeds, reps, lock):
     from concurrent.futures import ThreadPoolExecutor
 
     config, trainer = build(task, method_name, exp, overrides)
-    if trainer.stages is None:
-        raise SystemExit(f"{method_name}'s trainer has no stages to time")
-    st = {name: jax.vmap(fn) for name, fn in trainer.stages.items()}
+    needed = ("collect", "relabel_test_store", "update", "evaluate")
+    if trainer.stages is None or not set(needed) <= set(trainer.stages):
+        raise SystemExit(f"{method_name}'s trainer does not have the stages {needed} to time")
+    st = {name: jax.vmap(trainer.stages[name]) for name in needed}
     keys = jax.random.split(jax.random.key(0), seeds)
     runner = jax.jit(jax.vmap(trainer.init))(keys)
     episodes = jax.eval_shape(st["collect"], runner, keys)[1]

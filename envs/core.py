@@ -126,8 +126,9 @@ class GoalEnv:
     """Base class: the protocol plus the helpers every goal environment shares.
 
     Subclasses implement ``spec``, ``reset``, ``_transition`` (one step of the
-    dynamics, ignoring goals and time limits), ``achieved_goal``,
-    ``compute_reward``, ``is_success`` and ``_observation``.  ``step`` and
+    dynamics, ignoring goals and time limits), ``achieved_goal``, ``desired_goal``,
+    ``_set_goal`` (the sim relabelled to a goal), ``compute_reward``, ``is_success``
+    and ``_observation``.  ``step`` and
     ``with_goal`` are written once here so that reward, success, ``done`` and
     the time limit are computed identically everywhere.
     """
@@ -250,7 +251,8 @@ class GoalEnv:
     def observe(self, sim: Any, goal: Optional[Array] = None) -> Dict[str, Array]:
         """The observation dict of ``sim`` (relabelled to ``goal`` if given).
 
-        Buffers store ``sim`` pytrees and rebuild observations for any goal with this.
+        Buffers store ``sim`` pytrees and rebuild observations for any goal with this (unless
+        the env ``stores_observations``: then they keep the goal-free observation instead).
         """
         if goal is not None:
             sim = self._set_goal(sim, jnp.asarray(goal, self.goal_dtype))

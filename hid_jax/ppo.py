@@ -337,9 +337,15 @@ def make_train(env: GoalEnv, config: PPOConfig, eval_key: Optional[jax.Array] = 
 
     # ---------------------------------------------------------------- normaliser, relabel + TEST
     def update_normalizers(runner: Runner, episodes) -> Runner:
-        """Observation stats from every real state; goal stats from the desired goals and every
-        real achieved goal (the goals HER and HID relabel to)."""
-        obs_norm, goal_norm = episode_normalizer_update(runner.obs_norm, runner.goal_norm, env, episodes, t_len)
+        """Observation stats from every real state.  Goal stats from the goals the PPO batch
+        trains on (the desired goal, or with ``her_prob`` one achieved goal, per episode; in
+        expectation, :func:`replay.whole_episode_goal_weights`), so far desired goals are not
+        clipped by stats of achieved goals alone; HID alone: the desired goal and every real
+        achieved goal."""
+        her_weights = (replay.whole_episode_goal_weights(episodes.length, t_len, c.her_prob, c.her_strategy)
+                       if c.uses_rl else None)
+        obs_norm, goal_norm = episode_normalizer_update(runner.obs_norm, runner.goal_norm, env, episodes, t_len,
+                                                        her_weights)
         return runner.replace(obs_norm=obs_norm, goal_norm=goal_norm)
 
     def relabel_and_test(runner: Runner, episodes, key):
@@ -352,14 +358,8 @@ def make_train(env: GoalEnv, config: PPOConfig, eval_key: Optional[jax.Array] = 
         """HER-relabel whole episodes, then rewards, values, old log-probs and GAE under the
         (new) goals; flattened to ``N = E * T`` rows."""
         e = episodes.length.shape[0]
-        k_coin, k_idx = jax.random.split(key)
-        length = jnp.maximum(episodes.length, 1)
-        if c.her_strategy == "future":
-            j = 1 + jnp.floor(jax.random.uniform(k_idx, (e,)) * length).astype(jnp.int32)  # in [1, L]
-        else:
-            j = length
-        relabel = jax.random.uniform(k_coin, (e,)) < c.her_prob
-        goal = jnp.where(relabel[:, None], episodes.achieved[jnp.arange(e), jnp.minimum(j, length)], episodes.goal)
+        goal = replay.relabel_whole_episodes(episodes.achieved, episodes.goal, episodes.length, key, c.her_prob,
+                                             c.her_strategy)
         obs = episodes.observed(env, goal)  # (E, T+1, ...)
         flat_obs = jax.tree.map(lambda x: x.reshape((e * (t_len + 1),) + x.shape[2:]), obs)
         x = features(runner.obs_norm, runner.goal_norm, flat_obs)  # (E*(T+1), D)
@@ -443,12 +443,15 @@ def make_train(env: GoalEnv, config: PPOConfig, eval_key: Optional[jax.Array] = 
         return runner.replace(gradient_steps=runner.gradient_steps + 1), metrics
 
     # ---------------------------------------------------------------- one iteration
+    def collect(runner: Runner, key):
+        """Roll the behaviour policy; update the normalisers (a ``stages`` entry, as in continuous)."""
+        episodes = collect_episodes(env, behaviour, bundle_of(runner), key, c.num_envs)
+        metrics = {"episode_return": jnp.mean(episodes.returns()), "episode_success": jnp.mean(episodes.success)}
+        return update_normalizers(runner, episodes), episodes, metrics
+
     def iteration(runner: Runner, _):
         key, k_roll, k_test, k_her, k_perm, k_hid = jax.random.split(runner.key, 6)
-        runner = runner.replace(key=key)
-        episodes = collect_episodes(env, behaviour, bundle_of(runner), k_roll, c.num_envs)
-        metrics = {"episode_return": jnp.mean(episodes.returns()), "episode_success": jnp.mean(episodes.success)}
-        runner = update_normalizers(runner, episodes)
+        runner, episodes, metrics = collect(runner.replace(key=key), k_roll)
         if c.uses_hid:
             buf, test_metrics = relabel_and_test(runner, episodes, k_test)
             runner = runner.replace(hid_buffer=buf)
@@ -476,5 +479,6 @@ def make_train(env: GoalEnv, config: PPOConfig, eval_key: Optional[jax.Array] = 
         episodes = rollout_from(env, deterministic, bundle_of(runner), jax.random.key(0), eval_states, t_len)
         return {"eval_success": jnp.mean(episodes.success)}  # is_success at the last step
 
-    return chunked_trainer(init, iteration, evaluate, c,
-                           policy=lambda runner, obs: deterministic(bundle_of(runner), obs, None))
+    trainer = chunked_trainer(init, iteration, evaluate, c,
+                              policy=lambda runner, obs: deterministic(bundle_of(runner), obs, None))
+    return trainer._replace(stages={"collect": collect, "evaluate": evaluate})

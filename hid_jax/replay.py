@@ -1,8 +1,9 @@
 """Replay buffers as pure ``init / add / sample`` functions over pytrees (flashbax style).
 
-* :class:`EpisodeReplay` keeps whole episodes (for DQN and HER): sampling picks an
+* :class:`EpisodeReplay` keeps whole episodes (for DQN, DDPG and HER): sampling picks an
   episode, a real step ``t`` and, with probability ``her_prob``, relabels the goal
   to a future achieved goal of the same episode ("future" strategy, HER).
+  :func:`relabel_whole_episodes` is on-policy HER (PPO): one goal per episode.
 * :class:`ItemBuffer` keeps ``num_slots`` independent ring buffers of flat items,
   each insertion masked; PCHID uses one slot per k (B_1..B_K), PEHID one slot.
 
@@ -138,6 +139,40 @@ def her_goal_weights(length: jax.Array, t_len: int, her_prob: float, strategy: s
         per_t = jnp.where(t < span, 1.0 / jnp.maximum(span - t, 1.0), 0.0)
         reach = jnp.concatenate([jnp.zeros_like(span), jnp.cumsum(per_t, axis=1)], axis=1)
         achieved = jnp.where(j <= span, reach, 0.0)
+    else:
+        achieved = jnp.where(j == span, span, 0.0)
+    return (1.0 - her_prob) * span[:, 0], her_prob * achieved
+
+
+def relabel_whole_episodes(achieved: jax.Array, goal: jax.Array, length: jax.Array, key: jax.Array,
+                           her_prob: float, strategy: str = "future") -> jax.Array:
+    """On-policy HER (PPO+HER): with prob ``her_prob`` an episode's one goal becomes an achieved
+    goal of its own, ``m(s_j)`` with ``j`` uniform in ``[1, L]`` ("future") or ``j = L`` ("final").
+
+    ``achieved`` (E, T + 1, G), ``goal`` (E, G), ``length`` (E,); returns the goals (E, G).
+    """
+    _check_her_strategy(strategy)
+    e = length.shape[0]
+    k_coin, k_idx = jax.random.split(key)
+    length = jnp.maximum(length, 1)
+    if strategy == "future":
+        j = 1 + jnp.floor(jax.random.uniform(k_idx, (e,)) * length).astype(jnp.int32)  # in [1, L]
+    else:
+        j = length
+    relabel = jax.random.uniform(k_coin, (e,)) < her_prob
+    return jnp.where(relabel[:, None], achieved[jnp.arange(e), jnp.minimum(j, length)], goal)
+
+
+def whole_episode_goal_weights(length: jax.Array, t_len: int, her_prob: float, strategy: str = "future"
+                               ) -> Tuple[jax.Array, jax.Array]:
+    """The expected goal mix of :func:`relabel_whole_episodes` over an episode's ``L`` steps,
+    as :func:`her_goal_weights` gives it for :func:`episode_replay_sample`: ``(desired (N,),
+    achieved (N, T + 1))``, each episode's weights summing to its length."""
+    _check_her_strategy(strategy)
+    span = length.astype(jnp.float32)[:, None]  # (N, 1)
+    j = jnp.arange(t_len + 1)[None, :]
+    if strategy == "future":  # each of the L later states is the goal of all L steps with prob p / L
+        achieved = jnp.where((j >= 1) & (j <= span), 1.0, 0.0)
     else:
         achieved = jnp.where(j == span, span, 0.0)
     return (1.0 - her_prob) * span[:, 0], her_prob * achieved

@@ -46,7 +46,8 @@ class Trainer(NamedTuple):
     policy: Optional[Callable[[Any, Any], jax.Array]] = None
     stacked_axes: int = 0  # axes init stacks in front of one runner (hid_jax.sweep.vmap_configs: 1)
     # Where a trainer provides them, the pure functions one iteration is made of, by name, for
-    # benchmarks that time each part (hid_jax.continuous: collect, relabel_test_store, update, evaluate).
+    # benchmarks that time each part (hid_jax.continuous: collect, relabel_test_store, update,
+    # evaluate; hid_jax.ppo: collect, evaluate).
     stages: Optional[Dict[str, Callable]] = None
 
 

@@ -350,6 +350,35 @@ def test_her_goal_weights_are_the_samplers_goal_mix(strategy):
         replay.her_goal_weights(eps.length, 5, her_prob, "episode")
 
 
+@pytest.mark.parametrize("strategy", ["future", "final"])
+def test_whole_episode_goal_weights_are_the_relabellers_goal_mix(strategy):
+    """replay.whole_episode_goal_weights (PPO's goal normaliser weights) against the goals
+    relabel_whole_episodes really draws, each counted for the episode's L steps."""
+    lengths = np.array([5, 2, 1])
+    e_idx, j_idx = np.meshgrid(np.arange(3), np.arange(6), indexing="ij")
+    achieved = np.stack([e_idx, j_idx, np.ones_like(e_idx)], -1).astype(np.float32)  # unique per (e, j)
+    desired = np.stack([np.arange(3), np.zeros(3), np.zeros(3)], -1).astype(np.float32)
+    her_prob, draws = 0.8, 20_000
+    relabel = jax.vmap(lambda k: replay.relabel_whole_episodes(jnp.asarray(achieved), jnp.asarray(desired),
+                                                               jnp.asarray(lengths), k, her_prob, strategy))
+    goals = np.asarray(relabel(jax.random.split(jax.random.key(0), draws)))  # (draws, E, G)
+    desired_w, achieved_w = (np.asarray(w) for w in replay.whole_episode_goal_weights(jnp.asarray(lengths), 5,
+                                                                                      her_prob, strategy))
+    np.testing.assert_allclose(desired_w + achieved_w.sum(1), lengths, rtol=1e-6)
+    for e in range(3):
+        share = lambda g: np.mean(np.all(goals[:, e] == g, axis=1))
+        np.testing.assert_allclose(share(desired[e]) * lengths[e], desired_w[e], atol=0.015 * lengths[e])
+        for j in range(6):
+            np.testing.assert_allclose(share(achieved[e, j]) * lengths[e], achieved_w[e, j], atol=0.015 * lengths[e])
+        # by hand: "future" picks each of the states 1..L alike, "final" state L; state 0 never
+        expected = np.zeros(6)
+        expected[1:lengths[e] + 1] = her_prob if strategy == "future" else 0.0
+        expected[lengths[e]] = her_prob * (1 if strategy == "future" else lengths[e])
+        np.testing.assert_allclose(achieved_w[e], expected, rtol=1e-6)
+    with pytest.raises(ValueError, match="strategy"):
+        replay.whole_episode_goal_weights(jnp.asarray(lengths), 5, her_prob, "episode")
+
+
 def test_k_schedule_grows_only_when_flat():
     sched = hidlib.k_schedule_init(1, window=10)
     for i in range(100):  # steadily falling loss: never converged

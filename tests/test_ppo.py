@@ -9,6 +9,7 @@ import pytest
 
 import envs
 from hid_jax import hid, losses
+from hid_jax.continuous import normalizer_std
 from hid_jax.ppo import PPOConfig, make_train, run
 from tests.storing import StoringPointReach
 
@@ -170,6 +171,31 @@ def test_stored_observations_train_exactly_as_reobserved_sims(point):
     chex.assert_trees_all_equal(runner_a.policy, runner_b.policy)
 
 
+@pytest.mark.parametrize("method", ["PPO", "PPO+HER", "PCHID alone"])
+def test_goal_normaliser_fits_the_goals_training_uses(point, method):
+    """Goal stats from the goals the PPO batch trains on: plain PPO's desired goals alone;
+    PPO+HER's desired goal (1 - her_prob) or one achieved goal of states 1..L per episode; PCHID
+    alone's every real achieved goal and the desired goal (the goals HID relabels to)."""
+    extra = {"PPO": {}, "PPO+HER": dict(her_prob=0.8), "PCHID alone": dict(rl="none", hid="pchid", k_max=2)}[method]
+    trainer = make_train(point, PPOConfig(**{**BASE, "num_envs": 4, "num_iterations": 1, "eval_every": 1}, **extra))
+    runner, episodes, _ = jax.jit(trainer.stages["collect"])(trainer.init(jax.random.key(0)), jax.random.key(1))
+    achieved, desired, lengths = (np.asarray(x, np.float64) for x in (episodes.achieved, episodes.goal, episodes.length))
+    goals, weights = [], []
+    for e, length in enumerate(lengths.astype(int)):
+        goals += [desired[e]] + list(achieved[e, :length + 1])
+        if method == "PCHID alone":
+            weights += [1.0] * (length + 2)
+        else:  # each step of the episode trains on its one goal
+            p = 0.8 if method == "PPO+HER" else 0.0
+            weights += [(1 - p) * length, 0.0] + [p] * length
+    goals, weights = np.array(goals), np.array(weights)
+    mean = np.average(goals, axis=0, weights=weights)
+    std = np.sqrt(np.average((goals - mean) ** 2, axis=0, weights=weights))
+    np.testing.assert_allclose(runner.goal_norm.mean, mean, rtol=1e-4, atol=1e-6)
+    np.testing.assert_allclose(normalizer_std(runner.goal_norm, 1e-8), std, rtol=1e-4)
+    np.testing.assert_allclose(float(runner.goal_norm.count), weights.sum(), rtol=1e-5)
+
+
 # --------------------------------------------------------------------------- learning
 def test_ppo_learns_an_easier_point_reach():
     """Sparse -1/0 reward; a 0.2 success radius so that random exploration finds it."""
@@ -189,12 +215,17 @@ def test_ppo_her_learns_point_reach_where_ppo_does_not(point):
 
 @pytest.mark.parametrize("combine, weight, floor", [("joint", 1.0, 0.6), ("average", 0.5, 0.75)])
 def test_pchid_ppo_learns_point_reach(point, combine, weight, floor):
-    """PCHID drives it: far above PPO alone (0 on this budget) after 20 iterations
-    (seen over 3 seeds: joint 0.73-0.74, average 0.88-0.97)."""
-    m = train(point, num_iterations=20, eval_every=20, hid="pchid", k_max=3, k_growth_window=20,
-              combine=combine, hid_weight=weight)
-    assert float(m["eval_success"][-1]) >= floor, m["eval_success"]
-    assert float(m["train"]["k"][-1, -1]) > 1  # K grew
+    """PCHID drives it: far above PPO alone (0 on this budget) after 20 iterations.  Three seeds
+    in one vmapped program, the median judged: single seeds vary (seen: joint 0.66 / 0.77 / 0.70,
+    average 0.52 / 0.97 / 0.88; over 8 seeds run alone, average 0.45-0.99, seven of them >= 0.84)."""
+    config = PPOConfig(**{**BASE, "num_iterations": 20, "eval_every": 20, "hid": "pchid", "k_max": 3,
+                          "k_growth_window": 20, "combine": combine, "hid_weight": weight})
+    _, m = run(make_train(point, config), jax.random.split(jax.random.key(0), 3))
+    m = jax.tree.map(np.asarray, m)
+    assert np.median(m["eval_success"][:, -1]) >= floor, m["eval_success"]
+    assert (m["train"]["k"][:, -1, -1] > 1).all()  # K grew
     # Interaction TEST vs PointReach's steps_to on the k >= 2 candidates: it sharpens as the policy
-    # learns (seen in the last iteration: joint 0.48, average 0.82; recall 1.0)
-    assert hid.pooled_test_quality({k: v[-1, -1:] for k, v in m["train"].items()})["test_accuracy"] > 0.3
+    # learns (seen in the last iteration: joint 0.42-0.58, average 0.74-0.81; recall 1.0)
+    for seed in range(3):
+        last = {k: v[seed, -1, -1:] for k, v in m["train"].items()}
+        assert hid.pooled_test_quality(last)["test_accuracy"] > 0.3
