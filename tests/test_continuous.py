@@ -14,6 +14,7 @@ from hid_jax.continuous import (ContinuousConfig, make_train, normalize, normali
                                 normalizer_update, run)
 from hid_jax.losses import actor_loss, critic_loss, critic_targets
 from hid_jax.rollout import collect_episodes, first_success_step
+from tests.normaliser_reference import assert_normaliser_fits
 from tests.storing import StoringPointReach
 
 BASE = dict(num_envs=16, num_iterations=200, eval_every=50, updates_per_iteration=40, batch_size=128,
@@ -181,12 +182,7 @@ def test_goal_normaliser_fits_the_goals_training_uses(point, method):
                 w = 0.8 * sum(1.0 / (length - t) for t in range(j)) if method == "DDPG+HER" else 0.0
             goals.append(achieved[e, j])
             weights.append(w)
-    goals, weights = np.array(goals), np.array(weights)
-    mean = np.average(goals, axis=0, weights=weights)
-    std = np.sqrt(np.average((goals - mean) ** 2, axis=0, weights=weights))
-    np.testing.assert_allclose(runner.goal_norm.mean, mean, rtol=1e-4, atol=1e-6)
-    np.testing.assert_allclose(normalizer_std(runner.goal_norm, 1e-8), std, rtol=1e-4)
-    np.testing.assert_allclose(float(runner.goal_norm.count), weights.sum(), rtol=1e-5)
+    assert_normaliser_fits(runner.goal_norm, goals, weights)
 
 
 # --------------------------------------------------------------------------- training

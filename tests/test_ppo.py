@@ -9,8 +9,8 @@ import pytest
 
 import envs
 from hid_jax import hid, losses
-from hid_jax.continuous import normalizer_std
 from hid_jax.ppo import PPOConfig, make_train, run
+from tests.normaliser_reference import assert_normaliser_fits
 from tests.storing import StoringPointReach
 
 # Small-budget PointReach settings (episodes of 20 steps: a shorter horizon than Fetch's gamma wants).
@@ -188,12 +188,7 @@ def test_goal_normaliser_fits_the_goals_training_uses(point, method):
         else:  # each step of the episode trains on its one goal
             p = 0.8 if method == "PPO+HER" else 0.0
             weights += [(1 - p) * length, 0.0] + [p] * length
-    goals, weights = np.array(goals), np.array(weights)
-    mean = np.average(goals, axis=0, weights=weights)
-    std = np.sqrt(np.average((goals - mean) ** 2, axis=0, weights=weights))
-    np.testing.assert_allclose(runner.goal_norm.mean, mean, rtol=1e-4, atol=1e-6)
-    np.testing.assert_allclose(normalizer_std(runner.goal_norm, 1e-8), std, rtol=1e-4)
-    np.testing.assert_allclose(float(runner.goal_norm.count), weights.sum(), rtol=1e-5)
+    assert_normaliser_fits(runner.goal_norm, goals, weights)
 
 
 # --------------------------------------------------------------------------- learning
