@@ -327,8 +327,12 @@ def enable_compile_cache(path: str) -> None:
 def main(task: str, experiment: str, methods: Mapping[str, Method], figure_keys: Mapping[str, Sequence[str]],
          figures: Mapping[str, Dict[str, Any]], presets: Mapping[str, Mapping[str, Any]],
          paper: Mapping[str, Any], argv: Optional[Sequence[str]], doc: str,
-         config_class: type = FetchExperiment) -> dict:
-    """Parse the options (exit 2 on bad ones, before compiling), train, write the run folder, print the table."""
+         config_class: type = FetchExperiment, paper_steps: Optional[int] = PAPER_STEPS) -> dict:
+    """Parse the options (exit 2 on bad ones, before compiling), train, write the run folder, print the table.
+
+    ``paper_steps``: the env-step budget the ``paper`` values were measured at (Table 1's 1.25M), or
+    None where they are per training episode (FetchReach: the 'train success ep' columns).
+    """
     common.join_processes()  # several processes of one run (JAX_COORDINATOR_ADDRESS ...); else nothing
     backend = jax.default_backend()
     description = (doc + f"\nDefault preset: 'quick' on a CPU-only JAX backend, 'paper' on a GPU "
@@ -366,7 +370,7 @@ def main(task: str, experiment: str, methods: Mapping[str, Method], figure_keys:
         results = common.run_methods(env, configs, exp.seeds, exp.seed, parallel=exp.parallel_methods,
                                      vmap_methods=exp.vmap_methods, run_dir=run_dir, make_trainer=make_trainer, status=status,
                                      eval_fingerprint="trainer default eval key", **exp.checkpointing())
-    at_paper_budget = exp.steps == PAPER_STEPS
+    at_paper_budget = paper_steps is not None and exp.steps == paper_steps
     rows = []
     for name, r in results.items():
         ref = paper.get(name)
@@ -393,11 +397,13 @@ def main(task: str, experiment: str, methods: Mapping[str, Method], figure_keys:
     table = common.markdown_table(rows, columns)
     heading = (f"# {task}: success of the deterministic policy on {exp.eval_episodes} fixed episodes after "
                f"{_k(exp.steps)} env steps per seed (mean ± std over {exp.seeds} seeds)\n\n")
-    if not at_paper_budget:
-        heading += f"The paper's values are at {_k(PAPER_STEPS)} env steps; this run used {_k(exp.steps)}.\n\n"
+    if paper_steps is None:
+        heading += "The paper's values are training success by episode: compare the 'train success ep' columns.\n\n"
+    elif not at_paper_budget:
+        heading += f"The paper's values are at {_k(paper_steps)} env steps; this run used {_k(exp.steps)}.\n\n"
     figs = {t: (f if at_paper_budget else {k: v for k, v in f.items() if k != "reference"}) for t, f in figures.items()}
     summary = common.write_outputs(run_dir, experiment, exp, results, time.time() - start, figs,
-                                   extra={"task": task, "table": rows, "paper_env_steps": PAPER_STEPS})
+                                   extra={"task": task, "table": rows, "paper_env_steps": paper_steps})
     if runs.is_primary():
         (run_dir / "results.md").write_text(heading + table)
     runs.say(table, end="")

@@ -52,7 +52,8 @@ PRESETS = {
 
 def main(argv=None) -> dict:
     return fc.main("FetchReach", "fetch_reach", fc.REACH_METHODS, FIGURE_KEYS, FIGURES, PRESETS, fc.REACH_PAPER,
-                   argv, __doc__, config_class=ReachExperiment)
+                   argv, __doc__, config_class=ReachExperiment,
+                   paper_steps=None)  # the paper's Reach claims are per episode
 
 
 if __name__ == "__main__":
