@@ -24,6 +24,7 @@ from __future__ import annotations
 import copy
 import dataclasses
 import importlib
+import math
 import os
 import sys
 import time
@@ -103,6 +104,11 @@ REACH_METHODS: Dict[str, Method] = {
     # Beyond the paper: the off-policy family on Reach.
     "DDPG+HER": Method("ddpg", HER),
     "PCHID (DDPG noise)": Method("ddpg", dict(rl="none", **PCHID), "PCHID alone with DDPG's exploration"),
+    # Training success is that of the acting policy (std 1 in the unit action box for PCHID): this one
+    # acts with less noise. On Reach its steps then stay below the 5 cm threshold, every one-step pair
+    # is trivial and nothing is learned (experiments/README.md, session 19).
+    "PCHID std 0.2": Method("ppo", dict(rl="none", init_log_std=math.log(0.2), **PCHID),
+                            "PCHID alone exploring with Gaussian std 0.2 instead of PPO's initial 1"),
 }
 REACH_FIG4 = ["PPO", "PPO r10", "PPO+HER", "PCHID", "PCHID+PPO", "PCHID+HER"]
 REACH_FIG5C = ["PCHID+PPO", "PCHID+PPO average", "PCHID"]
