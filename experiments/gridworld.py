@@ -99,6 +99,8 @@ class GridWorldExperiment(common.ExperimentConfig):
                                        "'slots' each B_k equally often")
     average_outputs: str = field("raw", "averaged combinations (+DQN, +HER): 'raw' acts on Q + w * HID logits as "
                                         "the authors, 'standardised' standardises each over the actions first")
+    test_policy: str = field("hid", "the policy the Interaction TEST rolls: 'hid' the HID net (the paper's), "
+                                    "'acting' the policy that acts (with averaged outputs, the mix)")
     rnd_input: str = field("goal_offset", "what the RND TEST's nets see of a pair (s_t, g'): 'goal_offset' "
                                           "g' - m(s_t), 'observation' the policy's whole input")
 
@@ -113,6 +115,8 @@ class GridWorldExperiment(common.ExperimentConfig):
             raise ValueError(f"--hid-sampling must be one of {replay.SLOT_SAMPLING}, got {self.hid_sampling!r}")
         if self.average_outputs not in discrete.AVERAGE_OUTPUTS:
             raise ValueError(f"--average-outputs must be one of {discrete.AVERAGE_OUTPUTS}, got {self.average_outputs!r}")
+        if self.test_policy not in discrete.TEST_POLICIES:
+            raise ValueError(f"--test-policy must be one of {discrete.TEST_POLICIES}, got {self.test_policy!r}")
         if self.rnd_input not in hidlib.RND_INPUTS:
             raise ValueError(f"--rnd-input must be one of {hidlib.RND_INPUTS}, got {self.rnd_input!r}")
         if self.episodes % (self.eval_every) or self.eval_every % self.envs_per_iteration:
@@ -140,7 +144,8 @@ def method_config(name: str, exp: GridWorldExperiment) -> DiscreteConfig:
         updates_per_iteration=exp.updates_per_episode * exp.envs_per_iteration,
         gamma=0.9, lr=1e-3, batch_size=32, target_update_every=100, replay_transitions=30_000,
         hid_lr=exp.hid_lr, hid_batch_size=exp.hid_batch_size, hid_buffer_size=50_000, hid_sampling=exp.hid_sampling,
-        average_outputs=exp.average_outputs, rnd_input=exp.rnd_input, **overrides,
+        average_outputs=exp.average_outputs, test_policy=exp.test_policy, rnd_input=exp.rnd_input,
+        **overrides,
     )
 
 

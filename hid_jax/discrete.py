@@ -39,6 +39,7 @@ RL_CHOICES = ("dqn", "none")
 HID_CHOICES = ("none", "pchid", "pehid")
 COMBINE_CHOICES = ("joint", "average", "binary_ir", "continuous_ir")
 AVERAGE_OUTPUTS = ("raw", "standardised")
+TEST_POLICIES = ("hid", "acting")
 VIN_CONVS = ("auto", "lax", "shift", "im2col")
 
 
@@ -51,6 +52,9 @@ class DiscreteConfig(hidlib.MethodFlags):
     hid: str = "none"
     test: str = "interaction"
     test_fraction: float = 1.0  # Interaction TEST: share of each k's pairs rolled (hid.interaction_test)
+    # Interaction TEST: the greedy policy it rolls, "hid" the HID net (Algorithm 1's pi) or "acting" the policy
+    # that acts (with averaged outputs the mix of Q and HID; alone, the HID net either way)
+    test_policy: str = "hid"
     k_max: int = 1
     combine: str = "joint"
     hid_weight: float = 1.0  # joint: weight of the HID loss; average: weight w of the HID logits
@@ -105,6 +109,8 @@ class DiscreteConfig(hidlib.MethodFlags):
             bad("vin_conv", f"must be one of {VIN_CONVS}")
         if self.average_outputs not in AVERAGE_OUTPUTS:
             bad("average_outputs", f"must be one of {AVERAGE_OUTPUTS}")
+        if self.test_policy not in TEST_POLICIES:
+            bad("test_policy", f"must be one of {TEST_POLICIES}")
         if self.rnd_input not in hidlib.RND_INPUTS:
             bad("rnd_input", f"must be one of {hidlib.RND_INPUTS}")
         if self.uses_hid and self.test == "rnd":
@@ -207,6 +213,7 @@ def make_train(env: GoalEnv, config: DiscreteConfig, eval_states: Optional[State
     greedy_act = _greedy(act_scores)
     behaviour = epsilon_greedy(greedy_act, c.epsilon, n_act)
     greedy_hid = _greedy(lambda bundle, obs: hid_logits(bundle[0], bundle[1], obs))
+    greedy_test = greedy_act if c.test_policy == "acting" else greedy_hid
 
     # ---------------------------------------------------------------- init
     def init(key: jax.Array) -> Runner:
@@ -243,7 +250,7 @@ def make_train(env: GoalEnv, config: DiscreteConfig, eval_states: Optional[State
             novelty = lambda obs, k: hidlib.rnd_relative_novelty(
                 embed.apply, runner.rnd, hidlib.rnd_features(obs, c.rnd_input), k)
         return hidlib.relabel_test_store(env, runner.hid_buffer, episodes, runner.schedule.k, key, test=c.test,
-                                         k_max=c.k_max, slot_per_k=pchid, greedy=greedy_hid,
+                                         k_max=c.k_max, slot_per_k=pchid, greedy=greedy_test,
                                          params=(runner.q_params, runner.hid_params), test_fraction=c.test_fraction,
                                          novelty=novelty, rnd_threshold=c.rnd_threshold)
 

@@ -71,12 +71,31 @@ def test_chunk_does_not_retrace(bitflip5):
         runner, _ = chunk(runner)
 
 
+def test_test_policy_acting(bitflip5):
+    """The Interaction TEST rolls the acting policy when asked: the same run as the HID net's when PCHID acts
+    alone (they are one policy), a different TEST outcome when the acting policy is the averaged mix."""
+    def accepted(config):
+        _, metrics = run(make_train(bitflip5, config), jax.random.split(jax.random.key(0), 1))
+        return np.asarray(metrics["train"]["accepted_per_k"])
+
+    small = {**BASE, "num_iterations": 15}
+    alone = dict(hid="pchid", k_max=3, test="interaction", k_growth_window=5, **ALONE)
+    np.testing.assert_array_equal(accepted(DiscreteConfig(**small, **alone, test_policy="acting")),
+                                  accepted(DiscreteConfig(**small, **alone)))
+    # w -> 0 with standardised outputs: the acting policy is the Q-net's, which the TEST then rolls instead
+    mixed = dict(rl="dqn", her_prob=0.8, hid="pchid", k_max=3, k_growth_window=5, combine="average",
+                 hid_weight=1e-3, average_outputs="standardised")
+    hid_rolls, acting_rolls = (accepted(DiscreteConfig(**small, **mixed, test_policy=p)) for p in ("hid", "acting"))
+    assert hid_rolls[..., 1:].sum() > 0 and not np.array_equal(hid_rolls, acting_rolls)
+
+
 @pytest.mark.parametrize("bad, field", [
     (dict(rl="ppo"), "rl"), (dict(hid="hid"), "hid"), (dict(test="oracle"), "test"),
     (dict(combine="sum"), "combine"), (dict(rl="none"), "hid"), (dict(her_prob=1.5), "her_prob"),
     (dict(rl="none", hid="pchid", her_prob=0.8), "her_prob"), (dict(k_max=0), "k_max"),
     (dict(num_iterations=10, eval_every=3), "num_iterations"), (dict(hid_sampling="k"), "hid_sampling"),
     (dict(average_outputs="softmax"), "average_outputs"), (dict(rnd_input="pixels"), "rnd_input"),
+    (dict(test_policy="q"), "test_policy"),
     (dict(hid="pchid", test="rnd", k_max=1), "k_max"), (dict(hid="pchid", test="rnd", k_max=2, rnd_threshold=0.0), "rnd_threshold"),
 ])
 def test_bad_config_names_the_field(bitflip5, bad, field):

@@ -150,6 +150,10 @@ def test_gridworld_hid_options_reach_the_method_configs():
     assert (config.batch_size, config.lr) == (32, 1e-3)  # DQN's own settings are untouched
     standardised = gridworld.GridWorldExperiment(average_outputs="standardised")
     assert gridworld.method_config("PCHID-5+HER", standardised).average_outputs == "standardised"
+    acting = gridworld.GridWorldExperiment(test_policy="acting")
+    assert gridworld.method_config("PCHID-5+HER", acting).test_policy == "acting"
+    with pytest.raises(ValueError, match="test-policy"):
+        gridworld.GridWorldExperiment(test_policy="q").validate()
 
 
 def test_gridworld_table_shows_the_paper_only_for_16x16(capsys):
