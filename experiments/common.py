@@ -200,7 +200,7 @@ def run_methods(env, method_configs: Mapping[str, Any], seeds: int, seed: int,
                     if log is not None:
                         log.append(i, m)
                     progress.advance(status(name, c, i, m), description=name)
-                # After the chunk's metrics reached the host; a resumed run counts from its own start.
+                # After the chunk's metrics reached the host; a resumed run carries its log's time on.
                 chunk_times.append(wall_s())
 
             _, metrics = run(trainer, keys, on_chunk, checkpoint=spec)
@@ -208,9 +208,11 @@ def run_methods(env, method_configs: Mapping[str, Any], seeds: int, seed: int,
             wall, done = wall_s(), []
             for name, c, m in zip(names, configs, members(metrics, 2)):
                 result = summarise(env, c, m, wall, seeds, per_iteration)
-                # Wall-clock at each evaluation run in this process (the first includes compiling):
-                # time-to-success curves; chunks restored from a checkpoint have no entry here.
-                result["curves"]["wall_clock_s"] = [float("nan")] * start_chunk + chunk_times
+                # Wall-clock at each evaluation (the first includes compiling), for time-to-success:
+                # chunks restored from a checkpoint take theirs from metrics.jsonl (NaN without a log).
+                restored = (logs[0].restored_wall_s if logs[0] is not None else [])[:start_chunk]
+                result["curves"]["wall_clock_s"] = (restored + [float("nan")] * (start_chunk - len(restored))
+                                                    + chunk_times)
                 if len(group) > 1:
                     result["trained_with"] = names  # one program: the wall-clock is the group's
                 if run_dir is not None and runs.is_primary():

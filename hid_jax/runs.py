@@ -355,6 +355,7 @@ class MetricsLog:
         self.run_dir, self.method = Path(run_dir), method
         self.episodes_per_chunk, self.env_steps_per_chunk = episodes_per_chunk, env_steps_per_chunk
         self._wall_offset, self._start = 0.0, time.time()
+        self.restored_wall_s: List[float] = []  # wall_s of the chunks kept by truncate, in order
         self._tb, self._writes = None, is_primary()
         if tensorboard:
             try:
@@ -418,12 +419,15 @@ class MetricsLog:
 
     def truncate(self, chunks_done: int) -> None:
         """Before resuming at ``chunks_done``: drop this method's lines past it (no duplicates after
-        the resumed chunks are logged again) and carry its wall time on."""
+        the resumed chunks are logged again) and carry its wall time on; the kept chunks' wall_s
+        go to ``restored_wall_s`` (NaN for a chunk without a line)."""
         with _log_lock:
             lines = read_metrics(self.run_dir)
             keep = [r for r in lines if r.get("method") != self.method or r.get("chunk", 0) <= chunks_done]
             mine = [r for r in keep if r.get("method") == self.method]
             self._wall_offset = float(mine[-1].get("wall_s", 0.0)) if mine else 0.0
+            by_chunk = {r.get("chunk"): float(r.get("wall_s", float("nan"))) for r in mine}
+            self.restored_wall_s = [by_chunk.get(c, float("nan")) for c in range(1, chunks_done + 1)]
             self._start = time.time()
             if self._writes and (self.run_dir / METRICS_JSONL).exists():
                 write_text(self.run_dir / METRICS_JSONL, "".join(json.dumps(r) + "\n" for r in keep))

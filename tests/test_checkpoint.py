@@ -250,6 +250,7 @@ def test_metrics_log_lines_and_truncate_on_resume(tiny, reference, tmp_path):
     # resuming at chunk 4 drops this method's lines after it, keeps the others, carries wall time on
     resumed = runs.MetricsLog(tmp_path, "tiny", 4, 24)
     resumed.truncate(4)
+    assert resumed.restored_wall_s == [r["wall_s"] for r in mine[:4]]
     assert [(r["method"], r["chunk"]) for r in runs.read_metrics(tmp_path)] == \
         [("tiny", c) for c in range(1, 5)] + [("other", 1)]
     rec = resumed.append(4, jax.tree.map(lambda x: x[:, 4], metrics))

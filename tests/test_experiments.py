@@ -106,6 +106,10 @@ def test_bitflip_resume_continues_to_the_same_result(tmp_path):
     lines = [json.loads(l) for l in (tmp_path / "part" / "metrics.jsonl").read_text().splitlines()]
     for name in full["methods"]:
         assert sorted(l["chunk"] for l in lines if l["method"] == name) == [1, 2]
+        # the restored chunk keeps its wall-clock (time-to-success after a resume), the new one follows it
+        wall = json.loads((tmp_path / "part" / "methods" / f"{name}.json").read_text())["curves"]["wall_clock_s"]
+        logged = [l["wall_s"] for l in sorted(lines, key=lambda l: l["chunk"]) if l["method"] == name]
+        assert wall[0] == logged[0] and logged[0] < wall[1] == pytest.approx(logged[1], abs=1.0)
     # --resume with --overwrite, or a folder without a run, exits 2 before compiling
     for argv in (["--resume", str(tmp_path / "part"), "--overwrite", "true"], ["--resume", str(tmp_path / "none")]):
         with pytest.raises(SystemExit) as e:
