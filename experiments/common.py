@@ -209,10 +209,10 @@ def run_methods(env, method_configs: Mapping[str, Any], seeds: int, seed: int,
             for name, c, m in zip(names, configs, members(metrics, 2)):
                 result = summarise(env, c, m, wall, seeds, per_iteration)
                 # Wall-clock at each evaluation (the first includes compiling), for time-to-success:
-                # chunks restored from a checkpoint take theirs from metrics.jsonl (NaN without a log).
-                restored = (logs[0].restored_wall_s if logs[0] is not None else [])[:start_chunk]
-                result["curves"]["wall_clock_s"] = (restored + [float("nan")] * (start_chunk - len(restored))
-                                                    + chunk_times)
+                # chunks restored from a checkpoint take theirs from metrics.jsonl (MetricsLog.truncate,
+                # called for every resume, so a fresh run restores none).
+                restored = logs[0].restored_wall_s if logs[0] is not None else []
+                result["curves"]["wall_clock_s"] = restored + chunk_times
                 if len(group) > 1:
                     result["trained_with"] = names  # one program: the wall-clock is the group's
                 if run_dir is not None and runs.is_primary():
