@@ -62,6 +62,28 @@ class ExperimentConfig:
                     keep_checkpoints=self.keep_checkpoints, tensorboard=self.tensorboard)
 
 
+@dataclasses.dataclass(frozen=True)
+class PCHIDExperimentConfig(ExperimentConfig):
+    """The options of an experiment that trains PCHID: also the rule for growing K (Algorithm 1).
+
+    K grows by one once |mean(loss[-2w:-w]) - mean(loss[-w:])| < threshold over the HID losses of
+    the last 2w gradient steps (:class:`hid_jax.hid.KSchedule`); the paper: w = 100, 0.03.
+    """
+
+    k_growth_window: int = field(100, "PCHID: HID gradient steps per window w of the growth rule (K grows when "
+                                      "the mean loss of the last two windows differs by < --k-growth-threshold)")
+    k_growth_threshold: float = field(0.03, "PCHID: how flat the HID loss must be for K to grow")
+
+    def validate(self) -> None:
+        super().validate()
+        cli.require_positive(self, "k_growth_window")
+        cli.require(self.k_growth_threshold >= 0, "k_growth_threshold", f"must be >= 0, got {self.k_growth_threshold}")
+
+    def curriculum(self) -> Dict[str, Any]:
+        """The trainer-config fields of these options."""
+        return dict(k_growth_window=self.k_growth_window, k_growth_threshold=self.k_growth_threshold)
+
+
 def join_processes() -> bool:
     """Join the multi-process run the environment describes, if any (:func:`hid_jax.parallel.initialize_distributed`).
 

@@ -122,7 +122,7 @@ def available(methods: Mapping[str, Method]) -> Dict[str, Method]:
 
 # --------------------------------------------------------------------------- options
 @dataclasses.dataclass(frozen=True)
-class FetchExperiment(common.ExperimentConfig):
+class FetchExperiment(common.PCHIDExperimentConfig):
     """Options of every Fetch experiment (defaults: the paper preset)."""
 
     out: str = field("runs/fetch", "run folder (summary.json, curves.json, results.md, PNG plots)")
@@ -208,7 +208,8 @@ def method_config(method: Method, exp: FetchExperiment) -> Any:
                       target_update_every=exp.target_update_every, replay_transitions=exp.replay_transitions or exp.steps)
     values.update(method.overrides)
     if values.get("hid", "none") != "none":
-        values.update(k_max=exp.k_max, test_fraction=exp.test_fraction, hid_sampling=exp.hid_sampling)
+        values.update(k_max=exp.k_max, test_fraction=exp.test_fraction, hid_sampling=exp.hid_sampling,
+                      **exp.curriculum())
         if values.get("rl") != "none" and values.get("combine", "joint") == "joint":
             values["hid_weight"] = exp.hid_weight
     names = {f.name for f in dataclasses.fields(cls)}

@@ -83,7 +83,7 @@ FIGURE_KEYS = {"fig3a": "Fig 3a: comparison", "fig3b": "Fig 3b: TEST functions",
 
 
 @dataclasses.dataclass(frozen=True)
-class GridWorldExperiment(common.ExperimentConfig):
+class GridWorldExperiment(common.PCHIDExperimentConfig):
     out: str = field("runs/gridworld", "run folder (summary.json, curves.json, PNG plots)")
     methods: str = field("all", "comma-separated method names or figure keys (" + ", ".join(FIGURE_KEYS) + ")")
     size: int = field(16, "map size")
@@ -145,7 +145,7 @@ def method_config(name: str, exp: GridWorldExperiment) -> DiscreteConfig:
         gamma=0.9, lr=1e-3, batch_size=32, target_update_every=100, replay_transitions=30_000,
         hid_lr=exp.hid_lr, hid_batch_size=exp.hid_batch_size, hid_buffer_size=50_000, hid_sampling=exp.hid_sampling,
         average_outputs=exp.average_outputs, test_policy=exp.test_policy, rnd_input=exp.rnd_input,
-        **overrides,
+        **exp.curriculum(), **overrides,
     )
 
 

@@ -158,6 +158,14 @@ def test_gridworld_hid_options_reach_the_method_configs():
     assert gridworld.method_config("PCHID-5+HER", acting).test_policy == "acting"
     with pytest.raises(ValueError, match="test-policy"):
         gridworld.GridWorldExperiment(test_policy="q").validate()
+    # PCHID's growth rule (Algorithm 1) is an option; its default is the paper's w = 100, 0.03.
+    assert (config.k_growth_window, config.k_growth_threshold) == (100, 0.03)
+    faster = gridworld.method_config("PCHID-5+HER", gridworld.GridWorldExperiment(k_growth_window=25,
+                                                                                  k_growth_threshold=0.1))
+    assert (faster.k_growth_window, faster.k_growth_threshold) == (25, 0.1)
+    for bad, word in ((dict(k_growth_window=0), "--k-growth-window"), (dict(k_growth_threshold=-1.0), "--k-growth-threshold")):
+        with pytest.raises(ValueError, match=word):
+            gridworld.GridWorldExperiment(**bad).validate()
 
 
 def test_gridworld_table_shows_the_paper_only_for_16x16(capsys):

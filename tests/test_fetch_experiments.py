@@ -90,6 +90,10 @@ def test_method_choices():
     assert (ddpg.her_prob, ddpg.hid, ddpg.replay_transitions) == (0.0, "none", fc.PAPER_STEPS)
     pchid = fc.method_config(fc.REACH_METHODS["PCHID"], fetch_reach.ReachExperiment(hid_sampling="slots"))
     assert (pchid.hid, pchid.hid_sampling) == ("pchid", "slots")
+    faster = fc.method_config(fc.REACH_METHODS["PCHID"], fetch_reach.ReachExperiment(k_growth_window=20,
+                                                                                      k_growth_threshold=0.05))
+    assert (faster.k_growth_window, faster.k_growth_threshold) == (20, 0.05)
+    assert (pehid.k_growth_window, pehid.k_growth_threshold) == (100, 0.03)  # the paper's rule by default
     narrow = fc.method_config(fc.REACH_METHODS["PCHID std 0.2"], fetch_reach.ReachExperiment())
     assert (narrow.rl, narrow.hid) == ("none", "pchid") and np.exp(narrow.init_log_std) == pytest.approx(0.2)
     assert set(fc.TABLE1) <= set(fc.TABLE1_METHODS) and set(fc.REACH_FIG4 + fc.REACH_FIG5C) <= set(fc.REACH_METHODS)
