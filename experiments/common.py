@@ -64,15 +64,12 @@ class ExperimentConfig:
 
 @dataclasses.dataclass(frozen=True)
 class PCHIDExperimentConfig(ExperimentConfig):
-    """The options of an experiment that trains PCHID: also the rule for growing K (Algorithm 1).
+    """The options of an experiment that trains PCHID: also its rule for growing K (Algorithm 1,
+    :class:`hid_jax.hid.KSchedule`), by default the paper's."""
 
-    K grows by one once |mean(loss[-2w:-w]) - mean(loss[-w:])| < threshold over the HID losses of
-    the last 2w gradient steps (:class:`hid_jax.hid.KSchedule`); the paper: w = 100, 0.03.
-    """
-
-    k_growth_window: int = field(100, "PCHID: HID gradient steps per window w of the growth rule (K grows when "
+    k_growth_window: int = field(hid.K_GROWTH_WINDOW, "PCHID: HID gradient steps per window w of the growth rule (K grows when "
                                       "the mean loss of the last two windows differs by < --k-growth-threshold)")
-    k_growth_threshold: float = field(0.03, "PCHID: how flat the HID loss must be for K to grow")
+    k_growth_threshold: float = field(hid.K_GROWTH_THRESHOLD, "PCHID: how flat the HID loss must be for K to grow")
 
     def validate(self) -> None:
         super().validate()

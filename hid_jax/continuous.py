@@ -113,8 +113,8 @@ class ContinuousConfig(MethodFlags):
     hid_batch_size: int = 256
     hid_buffer_size: int = 100_000  # per k slot (PCHID) / merged (PEHID)
     hid_sampling: str = "items"  # PCHID's B_1..B_K: "items" uniform over their union, "slots" each B_k alike
-    k_growth_threshold: float = 0.03
-    k_growth_window: int = 100
+    k_growth_threshold: float = hidlib.K_GROWTH_THRESHOLD
+    k_growth_window: int = hidlib.K_GROWTH_WINDOW
     # --- networks
     hidden: Tuple[int, ...] = (256, 256, 256)
 

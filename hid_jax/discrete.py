@@ -77,8 +77,8 @@ class DiscreteConfig(hidlib.MethodFlags):
     hid_batch_size: int = 32
     hid_buffer_size: int = 50_000  # per k slot (PCHID) / merged (PEHID)
     hid_sampling: str = "items"  # PCHID's B_1..B_K: "items" uniform over their union, "slots" each B_k alike
-    k_growth_threshold: float = 0.03
-    k_growth_window: int = 100
+    k_growth_threshold: float = hidlib.K_GROWTH_THRESHOLD
+    k_growth_window: int = hidlib.K_GROWTH_WINDOW
     # --- RND TEST (hid.rnd_*): keep a k-step pair whose novelty is above rnd_threshold times its
     # predictor's running training loss; the paper's thresholds (0.25-0.30) are on a scale it does not give
     rnd_threshold: float = 10.0

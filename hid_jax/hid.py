@@ -423,6 +423,11 @@ def relabel_test_store(env: GoalEnv, buffer: replay.ItemBuffer, episodes: Episod
 
 
 # --------------------------------------------------------------------------- PCHID's K
+# Algorithm 1's rule as the paper gives it: K grows once two windows of 100 HID losses differ by < 0.03.
+K_GROWTH_WINDOW = 100
+K_GROWTH_THRESHOLD = 0.03
+
+
 @struct.dataclass
 class KSchedule:
     """Algorithm 1's growing K: add max(K) + 1 when the HID loss has converged.
