@@ -109,6 +109,11 @@ REACH_METHODS: Dict[str, Method] = {
     # is trivial and nothing is learned (experiments/README.md, session 19).
     "PCHID std 0.2": Method("ppo", dict(rl="none", init_log_std=math.log(0.2), **PCHID),
                             "PCHID alone exploring with Gaussian std 0.2 instead of PPO's initial 1"),
+    # The std-1 noise keeps a trained mean from finishing on the goal (benchmarks.reach_noise_probe: its
+    # final-step success is 1.00 at std 0.25 and 0.77 at std 1); this one starts at std 1, which collects
+    # the large steps that make non-trivial pairs, and narrows to DDPG's 0.2 by the last iteration.
+    "PCHID std 1 to 0.2": Method("ppo", dict(rl="none", final_log_std=math.log(0.2), **PCHID),
+                                 "PCHID alone, exploration std narrowing log-linearly from 1 to 0.2 over the run"),
 }
 REACH_FIG4 = ["PPO", "PPO r10", "PPO+HER", "PCHID", "PCHID+PPO", "PCHID+HER"]
 REACH_FIG5C = ["PCHID+PPO", "PCHID+PPO average", "PCHID"]

@@ -5,8 +5,8 @@
 
 Methods (experiments/fetch_common.py: REACH_METHODS): PPO, PPO r10 (success reward 10), PPO+HER
 (the paper's "HER"), PCHID (alone), PCHID+PPO (joint), PCHID+HER (joint, with PPO-based HER),
-PCHID+PPO average (Fig. 5c), and beyond the paper DDPG+HER, PCHID with DDPG's exploration and PCHID
-exploring with std 0.2 (PPO's initial std is 1).
+PCHID+PPO average (Fig. 5c), and beyond the paper DDPG+HER, PCHID with DDPG's exploration, PCHID
+exploring with std 0.2 (PPO's initial std is 1) and PCHID whose std narrows from 1 to 0.2 over the run.
 Paper: PCHID reaches >= 0.97 training success by episode 200, PCHID+HER 1.0; PPO stays low.
 """
 
@@ -22,8 +22,9 @@ FIGURE_KEYS = {"fig4": fc.REACH_FIG4, "fig5c": fc.REACH_FIG5C}
 FIGURES = {
     "Fig 4b: FetchReach reward": {"file": "fig4b_reward.png", "metric": "train_return", "smooth": 4,
                                   "methods": fc.REACH_FIG4},
-    "Fig 4c: FetchReach training success": {"file": "fig4c_success.png", "metric": "train_success", "smooth": 4,
-                                            "methods": fc.REACH_FIG4 + ["DDPG+HER", "PCHID (DDPG noise)", "PCHID std 0.2"]},
+    "Fig 4c: FetchReach training success": {
+        "file": "fig4c_success.png", "metric": "train_success", "smooth": 4,
+        "methods": fc.REACH_FIG4 + ["DDPG+HER", "PCHID (DDPG noise)", "PCHID std 0.2", "PCHID std 1 to 0.2"]},
     "Fig 5c: combination strategies": {"file": "fig5c_combination.png", "metric": "train_return", "smooth": 4,
                                        "methods": fc.REACH_FIG5C},
     "FetchReach: success vs env steps": {"file": "success_vs_steps.png", "metric": "eval_success", "x": "env_steps",

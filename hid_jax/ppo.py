@@ -16,8 +16,9 @@ A method is a config, as in :mod:`hid_jax.continuous`: ``rl`` in {"ppo", "none"}
   the Gaussian's mean is ``(1 - hid_weight) * ppo_mean + hid_weight * hid``.  PPO's
   ratio is taken for that acting policy, with the HID output of the batch held fixed.
 
-With ``rl="none"`` the HID network acts alone, exploring with a fixed Gaussian of
-std ``exp(init_log_std)`` (PPO's initial policy noise), and takes as many HID steps
+With ``rl="none"`` the HID network acts alone, exploring with a Gaussian of std
+``exp(init_log_std)`` (PPO's initial policy noise; with ``final_log_std`` its log
+moves linearly to that value over the run), and takes as many HID steps
 per iteration as PPO would take minibatch steps (PCHID alone under PPO's budget).
 The paper's FetchReach methods (Fig. 4) are: PPO; "PPO r10" (``success_reward=10``:
 PPO sees 10 instead of 0 at a successful step; the reported returns stay the env's);
@@ -129,6 +130,9 @@ class PPOConfig(MethodFlags):
     max_grad_norm: float = 0.5  # 0 = no gradient clipping
     normalize_advantages: bool = True  # per minibatch
     init_log_std: float = 0.0  # in the unit action scale; also the exploration noise of rl="none"
+    # rl="none" only: the exploration log-std moves linearly from init_log_std to this over the run
+    # (None = fixed).  With PPO the log-std is learned, so setting it is an error.
+    final_log_std: Optional[float] = None
     success_reward: float = 0.0  # PPO's reward at a successful step (env: 0); 10 = the paper's "PPO r10"
     # --- normalisation
     norm_clip: float = 5.0
@@ -165,6 +169,11 @@ class PPOConfig(MethodFlags):
                 bad(f, "must be an int >= 1")
         if self.num_iterations % self.eval_every:
             bad("num_iterations", f"must be a multiple of eval_every ({self.eval_every})")
+        if self.final_log_std is not None:
+            if not number("final_log_std"):
+                bad("final_log_std", "must be None or a finite number")
+            if self.uses_rl:
+                bad("final_log_std", "is for rl='none' only (PPO learns its log-std); set it to None")
         if not isinstance(self.eval_episodes, int) or isinstance(self.eval_episodes, bool) or self.eval_episodes < 100:
             bad("eval_episodes", "must be an int >= 100 (Plappert et al. evaluate on at least 100 episodes)")
         if not 0.0 <= self.gamma < 1.0:
@@ -279,13 +288,21 @@ def make_train(env: GoalEnv, config: PPOConfig, eval_key: Optional[jax.Array] = 
             m = (1.0 - c.hid_weight) * m + c.hid_weight * mean_net.apply(hid_params, x)
         return m
 
-    def log_std_of(bundle):
-        return bundle[0]["log_std"] if c.uses_rl else jnp.full((action_dim,), c.init_log_std, jnp.float32)
+    def exploration_log_std(runner):
+        """PPO's learned log-std; with rl="none" init_log_std, or its linear schedule to final_log_std."""
+        if c.uses_rl:
+            return runner.policy["log_std"]
+        log_std = jnp.asarray(c.init_log_std, jnp.float32)
+        if c.final_log_std is not None:
+            frac = runner.iteration.astype(jnp.float32) / max(c.num_iterations - 1, 1)
+            log_std = log_std + frac * (c.final_log_std - c.init_log_std)
+        return jnp.full((action_dim,), log_std, jnp.float32)
 
-    def behaviour(bundle, obs, key):
-        """A Gaussian sample, unsquashed (the env clips it to the Box)."""
+    def behaviour(acting, obs, key):
+        """A Gaussian sample, unsquashed (the env clips it to the Box); ``acting`` = (bundle, log_std)."""
+        bundle, log_std = acting
         m = mean_action(bundle, features(bundle[2], bundle[3], obs))
-        return from_unit(m + jnp.exp(log_std_of(bundle)) * jax.random.normal(key, m.shape))
+        return from_unit(m + jnp.exp(log_std) * jax.random.normal(key, m.shape))
 
     def deterministic(bundle, obs, key):
         del key
@@ -317,7 +334,8 @@ def make_train(env: GoalEnv, config: PPOConfig, eval_key: Optional[jax.Array] = 
         hid_target = policy["actor"] if c.shared_network else hid_params
         obs_norm, goal_norm = normalizer_init(obs_dim), normalizer_init(goal_dim)
         example_eps = jax.eval_shape(  # shapes only: nothing traced into the program
-            lambda k: collect_episodes(env, behaviour, (policy, hid_params, obs_norm, goal_norm), k, 1), key)
+            lambda k: collect_episodes(env, behaviour, ((policy, hid_params, obs_norm, goal_norm),
+                                                        jnp.zeros((action_dim,))), k, 1), key)
         return Runner(
             policy=policy,
             policy_opt=policy_tx.init(policy) if c.uses_rl else None,
@@ -445,8 +463,11 @@ def make_train(env: GoalEnv, config: PPOConfig, eval_key: Optional[jax.Array] = 
     # ---------------------------------------------------------------- one iteration
     def collect(runner: Runner, key):
         """Roll the behaviour policy; update the normalisers (a ``stages`` entry, as in continuous)."""
-        episodes = collect_episodes(env, behaviour, bundle_of(runner), key, c.num_envs)
+        log_std = exploration_log_std(runner)
+        episodes = collect_episodes(env, behaviour, (bundle_of(runner), log_std), key, c.num_envs)
         metrics = {"episode_return": jnp.mean(episodes.returns()), "episode_success": jnp.mean(episodes.success)}
+        if c.final_log_std is not None:  # a scheduled exploration noise is shown (PPO's learned one below)
+            metrics["log_std"] = jnp.mean(log_std)
         return update_normalizers(runner, episodes), episodes, metrics
 
     def iteration(runner: Runner, _):

@@ -96,6 +96,8 @@ def test_method_choices():
     assert (pehid.k_growth_window, pehid.k_growth_threshold) == (100, 0.03)  # the paper's rule by default
     narrow = fc.method_config(fc.REACH_METHODS["PCHID std 0.2"], fetch_reach.ReachExperiment())
     assert (narrow.rl, narrow.hid) == ("none", "pchid") and np.exp(narrow.init_log_std) == pytest.approx(0.2)
+    narrowing = fc.method_config(fc.REACH_METHODS["PCHID std 1 to 0.2"], fetch_reach.ReachExperiment())
+    assert (narrowing.rl, narrowing.init_log_std) == ("none", 0.0) and np.exp(narrowing.final_log_std) == pytest.approx(0.2)
     assert set(fc.TABLE1) <= set(fc.TABLE1_METHODS) and set(fc.REACH_FIG4 + fc.REACH_FIG5C) <= set(fc.REACH_METHODS)
 
 

@@ -1,6 +1,8 @@
 """PPO / PPO+HER / PCHID+PPO: GAE against a loop reference, the PPO losses by hand, configs fail
 loudly, no retracing, reproducibility, and each method learning PointReach on a small CPU budget."""
 
+import dataclasses
+
 import chex
 import jax
 import jax.numpy as jnp
@@ -111,6 +113,8 @@ def test_value_loss_gaussian_and_advantage_normalisation_by_hand():
     (dict(hid="pehid", combine="average", hid_weight=2.0), "hid_weight"), (dict(ent_coef=-0.1), "ent_coef"),
     (dict(success_reward=float("nan")), "success_reward"), (dict(hidden=()), "hidden"), (dict(num_envs=True), "num_envs"),
     (dict(hid="pchid", hid_sampling="k"), "hid_sampling"),
+    (dict(hid="pchid", final_log_std=-1.0), "final_log_std"),  # PPO learns its log-std
+    (dict(rl="none", hid="pchid", final_log_std=float("inf")), "final_log_std"),
 ])
 def test_bad_config_names_the_field(point, bad, field):
     with pytest.raises(ValueError, match=field):
@@ -128,6 +132,28 @@ def test_method_flags():
     assert not PPOConfig(rl="none", hid="pchid").uses_rl
     # the authors' 256 steps / minibatch 256 on FetchReach: 5 episodes of 50 steps, one minibatch
     assert PPOConfig().minibatches(50) == (1, 250) and PPOConfig(num_envs=16).minibatches(50) == (3, 256)
+
+
+def test_pchid_alone_exploration_noise_follows_its_schedule(point):
+    """rl="none" with final_log_std: the behaviour's spread moves from exp(init) to exp(final) linearly
+    in log-std over the run (the untrained mean is ~0, so the sampled actions' std is the noise's)."""
+    config = PPOConfig(**{**BASE, "num_envs": 64, "num_iterations": 5, "eval_every": 5, "init_log_std": 0.0,
+                          "final_log_std": float(np.log(0.02))}, rl="none", hid="pchid")
+    trainer = make_train(point, config)
+    runner = jax.jit(trainer.init)(jax.random.key(0))
+    collect = jax.jit(trainer.stages["collect"])
+    spreads = []
+    for i in (0, 2, 4):
+        _, episodes, metrics = collect(runner.replace(iteration=jnp.asarray(i, runner.iteration.dtype)), jax.random.key(i))
+        expected = (i / 4) * np.log(0.02)
+        assert float(metrics["log_std"]) == pytest.approx(expected, abs=1e-6)
+        spreads.append(float(np.std(np.asarray(episodes.action))))
+    # std 1 in a [-1, 1] box is clipped (about 0.8 after clipping); the later ones are far inside it
+    assert 0.6 < spreads[0] < 1.05
+    assert spreads[1] == pytest.approx(np.sqrt(0.02), rel=0.15)
+    assert spreads[2] == pytest.approx(0.02, rel=0.15)
+    _, fixed = run(make_train(point, dataclasses.replace(config, final_log_std=None)), jax.random.key(0)[None])
+    assert "log_std" not in fixed["train"]  # a fixed noise adds no metric (and keeps old checkpoints' layout)
 
 
 # --------------------------------------------------------------------------- jit hygiene, reproducibility
