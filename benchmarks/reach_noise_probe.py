@@ -14,7 +14,9 @@ measures, on ``--probe-states`` fresh resets:
   ``m(s) + r u``: the gain (distance moved along u over r: 1 = lands on the goal; the paper's
   Sec. 3 Ornstein-Uhlenbeck 'epsilon'), the step length, its cosine to u and the mean's norm;
 * per acting std sigma (``--sigmas``, unit action box): success at the last step and the final
-  distance of 50-step episodes acting with the mean plus N(0, sigma^2) (sigma 1 is PCHID's noise);
+  distance of whole episodes acting with the evaluation policy (the mean clipped to the box) plus
+  N(0, sigma^2), which the env clips again (sigma 1 is PCHID's noise; its training behaviour adds the
+  noise to the unclipped mean);
 * per k, over the HID buffer: the pairs kept, the mean offset |g' - m(s_t)|, and the clipped label
   action's norm and component along the offset (what the MSE fits the mean to).
 """
@@ -85,7 +87,7 @@ def label_stats(env, buffer) -> dict:
         if not size:
             continue
         items = jax.tree.map(lambda x: x[slot, :size], buffer.data)
-        achieved = np.asarray(jax.jit(lambda it: hidlib.item_obs(env, it)["achieved_goal"])(items))
+        achieved = np.asarray(hidlib.item_obs(env, items)["achieved_goal"])
         offset = np.asarray(items["goal"]) - achieved
         distance = np.linalg.norm(offset, axis=-1)
         label = np.clip(np.asarray(items["action"]).reshape(size, -1)[:, :offset.shape[-1]], -1.0, 1.0)
@@ -110,7 +112,7 @@ def main(argv=None) -> dict:
     a = p.parse_args(argv)
     if not 0 <= a.seed_index < 3:
         p.error(f"--seed-index must be 0, 1 or 2, got {a.seed_index}")
-    from experiments import fetch_common as fc
+    from experiments import common, fetch_common as fc
     from experiments.fetch_reach import ReachExperiment
 
     exp = ReachExperiment(seeds=1, methods="PCHID", steps=a.steps, eval_every=10, eval_episodes=100,
@@ -133,7 +135,7 @@ def main(argv=None) -> dict:
         env = envs.make(a.task)
     trainer = ppo.make_train(env, fc.method_config(fc.REACH_METHODS["PCHID"], exp))
     init, chunk = training._jitted(trainer)
-    runner = init(jax.random.split(jax.random.key(exp.seed), 3)[a.seed_index:a.seed_index + 1])
+    runner = init(common.seed_keys(exp.seed, 3)[a.seed_index:a.seed_index + 1])
     states = jax.vmap(env.reset)(jax.random.split(jax.random.key(123), a.probe_states))
     probe = make_probe(env, trainer, states, a.radii, a.sigmas, jax.random.key(5))
     result = {"task": a.task, "schedule": a.schedule, **SCHEDULES[a.schedule], "seed_index": a.seed_index,

@@ -93,6 +93,11 @@ def join_processes() -> bool:
     return jax.distributed.is_initialized()
 
 
+def seed_keys(seed: int, seeds: int) -> jax.Array:
+    """The per-seed keys of a run with ``--seed seed --seeds seeds`` (seed i of a run is row i)."""
+    return jax.random.split(jax.random.key(seed), seeds)
+
+
 def select_methods(requested: str, methods: Mapping[str, Any], figures: Mapping[str, Sequence[str]]) -> list:
     """Resolve ``--methods`` ("all", figure names and/or method names, comma-separated)."""
     names: list = []
@@ -176,7 +181,7 @@ def run_methods(env, method_configs: Mapping[str, Any], seeds: int, seed: int,
     if make_trainer is None:
         make_trainer = lambda name, config: make_train(env, config, eval_states, eval_budget, eval_steps)
     total_chunks = sum(c.num_iterations // c.eval_every for c in method_configs.values())
-    keys = jax.random.split(jax.random.key(seed), seeds)
+    keys = seed_keys(seed, seeds)
     groups = vmap_groups(method_configs) if vmap_methods else [[item] for item in method_configs.items()]
     if run_dir is not None and resume:
         check_resume_grouping(run_dir, groups)
