@@ -134,7 +134,7 @@ def main(argv=None) -> dict:
 
         env = envs.make(a.task)
     trainer = ppo.make_train(env, fc.method_config(fc.REACH_METHODS["PCHID"], exp))
-    init, chunk = training._jitted(trainer)
+    init, chunk = training.jitted(trainer)
     runner = init(common.seed_keys(exp.seed, 3)[a.seed_index:a.seed_index + 1])
     states = jax.vmap(env.reset)(jax.random.split(jax.random.key(123), a.probe_states))
     probe = make_probe(env, trainer, states, a.radii, a.sigmas, jax.random.key(5))

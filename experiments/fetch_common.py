@@ -114,6 +114,10 @@ REACH_METHODS: Dict[str, Method] = {
     # the large steps that make non-trivial pairs, and narrows to DDPG's 0.2 by the last iteration.
     "PCHID std 1 to 0.2": Method("ppo", dict(rl="none", final_log_std=math.log(0.2), **PCHID),
                                  "PCHID alone, exploration std narrowing log-linearly from 1 to 0.2 over the run"),
+    # PPO's learned log-std barely moves in 200 episodes (-0.01 at episode 200), so PCHID+HER acts with
+    # std ~1 as PCHID does; this one schedules PPO's log-std the same way (PPO no longer learns it).
+    "PCHID+HER std 1 to 0.2": Method("ppo", dict(HER, combine="joint", final_log_std=math.log(0.2), **PCHID),
+                                     "PCHID+HER, PPO's std scheduled from 1 to 0.2 instead of learned"),
 }
 REACH_FIG4 = ["PPO", "PPO r10", "PPO+HER", "PCHID", "PCHID+PPO", "PCHID+HER"]
 REACH_FIG5C = ["PCHID+PPO", "PCHID+PPO average", "PCHID"]

@@ -17,8 +17,7 @@ A method is a config, as in :mod:`hid_jax.continuous`: ``rl`` in {"ppo", "none"}
   ratio is taken for that acting policy, with the HID output of the batch held fixed.
 
 With ``rl="none"`` the HID network acts alone, exploring with a Gaussian of std
-``exp(init_log_std)`` (PPO's initial policy noise; with ``final_log_std`` its log
-moves linearly to that value over the run), and takes as many HID steps
+``exp(init_log_std)`` (PPO's initial policy noise), and takes as many HID steps
 per iteration as PPO would take minibatch steps (PCHID alone under PPO's budget).
 The paper's FetchReach methods (Fig. 4) are: PPO; "PPO r10" (``success_reward=10``:
 PPO sees 10 instead of 0 at a successful step; the reported returns stay the env's);
@@ -36,7 +35,9 @@ action on a fixed set of ``eval_episodes`` freshly sampled episodes (success =
 ``is_success`` at the last step), like :mod:`hid_jax.continuous`.
 
 Policy.  Gaussian in the unit-scaled action box with a state-independent, learned
-log-std; the mean is a linear head on a ``hidden`` tanh MLP with layer norm (the
+log-std (with ``final_log_std`` set, the log-std is not learned but scheduled: it moves
+linearly from ``init_log_std`` to ``final_log_std`` over the run, for PPO as for
+``rl="none"``, and PPO's ratio and entropy use the scheduled value); the mean is a linear head on a ``hidden`` tanh MLP with layer norm (the
 authors' FetchReach net: 64-64).  Sampled actions are *not* squashed: the env clips
 them to the Box (as gymnasium-robotics does), so the log-prob is the plain Gaussian's
 (no tanh Jacobian), and HID learns the *executed* action: its MSE targets are the
@@ -130,8 +131,8 @@ class PPOConfig(MethodFlags):
     max_grad_norm: float = 0.5  # 0 = no gradient clipping
     normalize_advantages: bool = True  # per minibatch
     init_log_std: float = 0.0  # in the unit action scale; also the exploration noise of rl="none"
-    # rl="none" only: the exploration log-std moves linearly from init_log_std to this over the run
-    # (None = fixed).  With PPO the log-std is learned, so setting it is an error.
+    # None: PPO learns its log-std (rl="none": it stays init_log_std).  A number: the log-std is
+    # scheduled instead, moving linearly from init_log_std to this over the run (PPO does not learn it).
     final_log_std: Optional[float] = None
     success_reward: float = 0.0  # PPO's reward at a successful step (env: 0); 10 = the paper's "PPO r10"
     # --- normalisation
@@ -172,8 +173,6 @@ class PPOConfig(MethodFlags):
         if self.final_log_std is not None:
             if not number("final_log_std"):
                 bad("final_log_std", "must be None or a finite number")
-            if self.uses_rl:
-                bad("final_log_std", "is for rl='none' only (PPO learns its log-std); set it to None")
         if not isinstance(self.eval_episodes, int) or isinstance(self.eval_episodes, bool) or self.eval_episodes < 100:
             bad("eval_episodes", "must be an int >= 100 (Plappert et al. evaluate on at least 100 episodes)")
         if not 0.0 <= self.gamma < 1.0:
@@ -288,9 +287,11 @@ def make_train(env: GoalEnv, config: PPOConfig, eval_key: Optional[jax.Array] = 
             m = (1.0 - c.hid_weight) * m + c.hid_weight * mean_net.apply(hid_params, x)
         return m
 
+    scheduled_std = c.final_log_std is not None
+
     def exploration_log_std(runner):
-        """PPO's learned log-std; with rl="none" init_log_std, or its linear schedule to final_log_std."""
-        if c.uses_rl:
+        """PPO's learned log-std (rl="none": init_log_std), or its linear schedule to final_log_std."""
+        if c.uses_rl and not scheduled_std:
             return runner.policy["log_std"]
         log_std = jnp.asarray(c.init_log_std, jnp.float32)
         if c.final_log_std is not None:
@@ -405,7 +406,11 @@ def make_train(env: GoalEnv, config: PPOConfig, eval_key: Optional[jax.Array] = 
         m = mean_net.apply(policy["actor"], batch["x"])
         if average:
             m = (1.0 - c.hid_weight) * m + c.hid_weight * batch["hid_mean"]
-        return losses.gaussian_log_prob(m, policy["log_std"], batch["u"])
+        return losses.gaussian_log_prob(m, policy_log_std(policy), batch["u"])
+
+    def policy_log_std(policy):
+        """The log-std PPO's loss sees: a scheduled one (set each iteration) gets no gradient."""
+        return jax.lax.stop_gradient(policy["log_std"]) if scheduled_std else policy["log_std"]
 
     # ---------------------------------------------------------------- gradient steps
     def ppo_loss_fn(params, batch, clip):
@@ -415,7 +420,7 @@ def make_train(env: GoalEnv, config: PPOConfig, eval_key: Optional[jax.Array] = 
         adv = losses.normalized_advantages(batch["adv"], mask) if c.normalize_advantages else batch["adv"]
         pg = losses.ppo_clip_loss(logp, batch["old_logp"], adv, clip, mask, c.dual_clip)
         vf = losses.value_loss(critic_net.apply(critic, batch["x"])[:, 0], batch["ret"], mask)
-        entropy = losses.gaussian_entropy(policy["log_std"])
+        entropy = losses.gaussian_entropy(policy_log_std(policy))
         log_ratio = jnp.clip(logp - batch["old_logp"], -20.0, 20.0)
         aux = {"policy_loss": pg, "value_loss": vf, "entropy": entropy,
                "approx_kl": losses.masked_mean(jnp.exp(log_ratio) - 1.0 - log_ratio, mask),
@@ -466,12 +471,14 @@ def make_train(env: GoalEnv, config: PPOConfig, eval_key: Optional[jax.Array] = 
         log_std = exploration_log_std(runner)
         episodes = collect_episodes(env, behaviour, (bundle_of(runner), log_std), key, c.num_envs)
         metrics = {"episode_return": jnp.mean(episodes.returns()), "episode_success": jnp.mean(episodes.success)}
-        if c.final_log_std is not None:  # a scheduled exploration noise is shown (PPO's learned one below)
+        if scheduled_std and not c.uses_rl:  # a scheduled noise is shown (PPO's log-std always, below)
             metrics["log_std"] = jnp.mean(log_std)
         return update_normalizers(runner, episodes), episodes, metrics
 
     def iteration(runner: Runner, _):
         key, k_roll, k_test, k_her, k_perm, k_hid = jax.random.split(runner.key, 6)
+        if c.uses_rl and scheduled_std:  # this iteration's log-std, for acting, old log-probs and the loss
+            runner = runner.replace(policy={**runner.policy, "log_std": exploration_log_std(runner)})
         runner, episodes, metrics = collect(runner.replace(key=key), k_roll)
         if c.uses_hid:
             buf, test_metrics = relabel_and_test(runner, episodes, k_test)

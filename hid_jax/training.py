@@ -154,7 +154,7 @@ def stop_on_signals(signals=(signal.SIGINT, signal.SIGTERM)):
 
 # ------------------------------------------------------------------ the loop
 
-def _jitted(trainer: Trainer, mesh: Optional[jax.sharding.Mesh] = None):
+def jitted(trainer: Trainer, mesh: Optional[jax.sharding.Mesh] = None):
     """``jit(vmap(init))`` and ``jit(vmap(chunk))`` placed on ``mesh`` (default: every device), made
     once per trainer and mesh: running the same trainer again (a resume in the same process,
     another length) does not recompile.
@@ -162,6 +162,8 @@ def _jitted(trainer: Trainer, mesh: Optional[jax.sharding.Mesh] = None):
     Both pin their outputs to :func:`hid_jax.parallel.runner_shardings` (buffers sharded along
     their batch axis, the rest replicated; metrics replicated), so the runner keeps one placement
     from ``init`` through every chunk and the checkpoint restore uses the same one.
+    Public for callers that drive the chunks themselves and look at the runner between them
+    (:mod:`benchmarks.reach_noise_probe`); :func:`run` is the usual way in.
     """
     mesh = parallel.make_mesh() if mesh is None else mesh
     cached = getattr(trainer.chunk, "_hid_jax_jitted", None)
@@ -214,7 +216,7 @@ def run(trainer: Trainer, keys: jax.Array, on_chunk: Optional[Callable[[int, Dic
     if mesh is not None and devices is not None:
         raise ValueError("run: give mesh or devices, not both")
     mesh = parallel.make_mesh(devices) if mesh is None else mesh
-    init, chunk = _jitted(trainer, mesh)
+    init, chunk = jitted(trainer, mesh)
     keys = parallel.put(keys, parallel.replicated(mesh))  # the same seed keys in every process
     abstract = jax.eval_shape(init, keys)  # traced, not compiled: capacities checked, a refused resume costs no compile
     with jax.set_mesh(mesh):

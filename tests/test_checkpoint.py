@@ -96,7 +96,7 @@ def test_stop_then_resume_is_bit_identical(tiny, reference, tmp_path):
     runner, metrics = training.run(trainer, keys, lambda i, m: seen.append(i),
                                    checkpoint=spec(tmp_path, env, every=5, resume=True))
     assert seen == [3, 4, 5]  # only the chunks not done before
-    assert training._jitted(trainer)[1]._cache_size() == 1  # the restored runner reuses the compiled chunk
+    assert training.jitted(trainer)[1]._cache_size() == 1  # the restored runner reuses the compiled chunk
     assert_same(resume_job.flat(runner), ref_runner)
     assert_same(resume_job.flat(metrics), ref_metrics)
     assert checkpoint.latest_step(tmp_path) == CHUNKS  # and the end is saved

@@ -98,6 +98,9 @@ def test_method_choices():
     assert (narrow.rl, narrow.hid) == ("none", "pchid") and np.exp(narrow.init_log_std) == pytest.approx(0.2)
     narrowing = fc.method_config(fc.REACH_METHODS["PCHID std 1 to 0.2"], fetch_reach.ReachExperiment())
     assert (narrowing.rl, narrowing.init_log_std) == ("none", 0.0) and np.exp(narrowing.final_log_std) == pytest.approx(0.2)
+    her_narrowing = fc.method_config(fc.REACH_METHODS["PCHID+HER std 1 to 0.2"], fetch_reach.ReachExperiment())
+    assert (her_narrowing.rl, her_narrowing.her_prob, her_narrowing.combine) == ("ppo", 0.8, "joint")
+    assert np.exp(her_narrowing.final_log_std) == pytest.approx(0.2)
     assert set(fc.TABLE1) <= set(fc.TABLE1_METHODS) and set(fc.REACH_FIG4 + fc.REACH_FIG5C) <= set(fc.REACH_METHODS)
 
 

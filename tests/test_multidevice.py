@@ -151,7 +151,7 @@ def _job(kind: str, out: Path) -> dict:
     result["buffer_leaves"], result["param_leaves"] = buffers, params
     result["other_leaves"] = {k: v for k, v in placed.items() if k not in buffers and k not in params}
 
-    _, chunk = training._jitted(trainer, mesh4)
+    _, chunk = training.jitted(trainer, mesh4)
     with jax.set_mesh(mesh4):
         hlo = chunk.lower(runner4).compile().as_text()
     result.update(_collectives(hlo, {REPLAY_EPISODES[kind], HID_ITEMS[kind]}))

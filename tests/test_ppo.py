@@ -113,7 +113,6 @@ def test_value_loss_gaussian_and_advantage_normalisation_by_hand():
     (dict(hid="pehid", combine="average", hid_weight=2.0), "hid_weight"), (dict(ent_coef=-0.1), "ent_coef"),
     (dict(success_reward=float("nan")), "success_reward"), (dict(hidden=()), "hidden"), (dict(num_envs=True), "num_envs"),
     (dict(hid="pchid", hid_sampling="k"), "hid_sampling"),
-    (dict(hid="pchid", final_log_std=-1.0), "final_log_std"),  # PPO learns its log-std
     (dict(rl="none", hid="pchid", final_log_std=float("inf")), "final_log_std"),
 ])
 def test_bad_config_names_the_field(point, bad, field):
@@ -154,6 +153,19 @@ def test_pchid_alone_exploration_noise_follows_its_schedule(point):
     assert spreads[2] == pytest.approx(0.02, rel=0.15)
     _, fixed = run(make_train(point, dataclasses.replace(config, final_log_std=None)), jax.random.key(0)[None])
     assert "log_std" not in fixed["train"]  # a fixed noise adds no metric (and keeps old checkpoints' layout)
+
+
+def test_ppo_with_a_scheduled_log_std_follows_it_and_does_not_learn_it(point):
+    """rl="ppo" with final_log_std: every iteration acts and trains with the schedule's log-std, which
+    no gradient step moves (PPO+HER here, combined with PCHID, as the FetchReach method)."""
+    config = PPOConfig(**{**BASE, "num_envs": 8, "num_iterations": 5, "eval_every": 1, "epochs": 2,
+                          "init_log_std": 0.0, "final_log_std": -1.0}, her_prob=0.8, hid="pchid", combine="joint")
+    runner, metrics = run(make_train(point, config), jax.random.key(0)[None])
+    np.testing.assert_allclose(np.asarray(metrics["train"]["log_std"])[0].ravel(), [0.0, -0.25, -0.5, -0.75, -1.0], atol=1e-6)
+    np.testing.assert_allclose(np.asarray(runner.policy["log_std"])[0], -1.0, atol=1e-6)
+    assert np.all(np.isfinite(np.asarray(metrics["train"]["policy_loss"])))
+    _, learned = run(make_train(point, dataclasses.replace(config, final_log_std=None)), jax.random.key(0)[None])
+    assert np.all(np.asarray(learned["train"]["log_std"])[0, 1:].ravel() != 0.0)  # without it PPO learns the log-std
 
 
 # --------------------------------------------------------------------------- jit hygiene, reproducibility
