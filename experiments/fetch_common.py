@@ -118,6 +118,9 @@ REACH_METHODS: Dict[str, Method] = {
     # std ~1 as PCHID does; this one schedules PPO's log-std the same way (PPO no longer learns it).
     "PCHID+HER std 1 to 0.2": Method("ppo", dict(HER, combine="joint", final_log_std=math.log(0.2), **PCHID),
                                      "PCHID+HER, PPO's std scheduled from 1 to 0.2 instead of learned"),
+    # Its control: the same schedule without PCHID.
+    "PPO+HER std 1 to 0.2": Method("ppo", dict(HER, final_log_std=math.log(0.2)),
+                                   "PPO+HER, its std scheduled from 1 to 0.2 instead of learned"),
 }
 REACH_FIG4 = ["PPO", "PPO r10", "PPO+HER", "PCHID", "PCHID+PPO", "PCHID+HER"]
 REACH_FIG5C = ["PCHID+PPO", "PCHID+PPO average", "PCHID"]

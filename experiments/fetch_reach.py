@@ -25,7 +25,7 @@ FIGURES = {
     "Fig 4c: FetchReach training success": {
         "file": "fig4c_success.png", "metric": "train_success", "smooth": 4,
         "methods": fc.REACH_FIG4 + ["DDPG+HER", "PCHID (DDPG noise)", "PCHID std 0.2", "PCHID std 1 to 0.2",
-                                          "PCHID+HER std 1 to 0.2"]},
+                                          "PCHID+HER std 1 to 0.2", "PPO+HER std 1 to 0.2"]},
     "Fig 5c: combination strategies": {"file": "fig5c_combination.png", "metric": "train_return", "smooth": 4,
                                        "methods": fc.REACH_FIG5C},
     "FetchReach: success vs env steps": {"file": "success_vs_steps.png", "metric": "eval_success", "x": "env_steps",

@@ -37,9 +37,10 @@ action on a fixed set of ``eval_episodes`` freshly sampled episodes (success =
 Policy.  Gaussian in the unit-scaled action box with a state-independent, learned
 log-std (with ``final_log_std`` set, the log-std is not learned but scheduled: it moves
 linearly from ``init_log_std`` to ``final_log_std`` over the run, for PPO as for
-``rl="none"``, and PPO's ratio and entropy use the scheduled value); the mean is a linear head on a ``hidden`` tanh MLP with layer norm (the
-authors' FetchReach net: 64-64).  Sampled actions are *not* squashed: the env clips
-them to the Box (as gymnasium-robotics does), so the log-prob is the plain Gaussian's
+``rl="none"``, and PPO's ratio and entropy use the scheduled value); the mean is a
+linear head on a ``hidden`` tanh MLP with layer norm (the authors' FetchReach net: 64-64).
+Sampled actions are *not* squashed: the env clips them to the Box (as gymnasium-robotics
+does), so the log-prob is the plain Gaussian's
 (no tanh Jacobian), and HID learns the *executed* action: its MSE targets are the
 stored samples clipped to the Box.  Evaluation and the Interaction TEST act with the
 clipped mean.  The critic is a separate network of the same shape with its own Adam

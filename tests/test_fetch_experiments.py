@@ -101,6 +101,8 @@ def test_method_choices():
     her_narrowing = fc.method_config(fc.REACH_METHODS["PCHID+HER std 1 to 0.2"], fetch_reach.ReachExperiment())
     assert (her_narrowing.rl, her_narrowing.her_prob, her_narrowing.combine) == ("ppo", 0.8, "joint")
     assert np.exp(her_narrowing.final_log_std) == pytest.approx(0.2)
+    control = fc.method_config(fc.REACH_METHODS["PPO+HER std 1 to 0.2"], fetch_reach.ReachExperiment())
+    assert (control.hid, control.her_prob, control.final_log_std) == ("none", 0.8, her_narrowing.final_log_std)
     assert set(fc.TABLE1) <= set(fc.TABLE1_METHODS) and set(fc.REACH_FIG4 + fc.REACH_FIG5C) <= set(fc.REACH_METHODS)
 
 
