@@ -118,6 +118,12 @@ REACH_METHODS: Dict[str, Method] = {
     # std ~1 as PCHID does; this one schedules PPO's log-std the same way (PPO no longer learns it).
     "PCHID+HER std 1 to 0.2": Method("ppo", dict(HER, combine="joint", final_log_std=math.log(0.2), **PCHID),
                                      "PCHID+HER, PPO's std scheduled from 1 to 0.2 instead of learned"),
+    # Fig. 5c's two combinations under the same schedule.
+    "PCHID+PPO std 1 to 0.2": Method("ppo", dict(combine="joint", final_log_std=math.log(0.2), **PCHID),
+                                     "joint training, PPO's std scheduled from 1 to 0.2"),
+    "PCHID+PPO average std 1 to 0.2": Method("ppo", dict(combine="average", hid_weight=0.5,
+                                                         final_log_std=math.log(0.2), **PCHID),
+                                             "averaged outputs (w = 0.5), PPO's std scheduled from 1 to 0.2"),
     # Its control: the same schedule without PCHID.
     "PPO+HER std 1 to 0.2": Method("ppo", dict(HER, final_log_std=math.log(0.2)),
                                    "PPO+HER, its std scheduled from 1 to 0.2 instead of learned"),

@@ -27,7 +27,9 @@ FIGURES = {
         "methods": fc.REACH_FIG4 + ["DDPG+HER", "PCHID (DDPG noise)", "PCHID std 0.2", "PCHID std 1 to 0.2",
                                           "PCHID+HER std 1 to 0.2", "PPO+HER std 1 to 0.2"]},
     "Fig 5c: combination strategies": {"file": "fig5c_combination.png", "metric": "train_return", "smooth": 4,
-                                       "methods": fc.REACH_FIG5C},
+                                       "methods": fc.REACH_FIG5C + ["PCHID+PPO std 1 to 0.2",
+                                                                    "PCHID+PPO average std 1 to 0.2",
+                                                                    "PCHID std 1 to 0.2"]},
     "FetchReach: success vs env steps": {"file": "success_vs_steps.png", "metric": "eval_success", "x": "env_steps",
                                          "methods": list(fc.REACH_METHODS)},
 }

@@ -103,6 +103,9 @@ def test_method_choices():
     assert np.exp(her_narrowing.final_log_std) == pytest.approx(0.2)
     control = fc.method_config(fc.REACH_METHODS["PPO+HER std 1 to 0.2"], fetch_reach.ReachExperiment())
     assert (control.hid, control.her_prob, control.final_log_std) == ("none", 0.8, her_narrowing.final_log_std)
+    for name, combine in (("PCHID+PPO std 1 to 0.2", "joint"), ("PCHID+PPO average std 1 to 0.2", "average")):
+        fig5c = fc.method_config(fc.REACH_METHODS[name], fetch_reach.ReachExperiment())
+        assert (fig5c.combine, fig5c.her_prob, fig5c.final_log_std) == (combine, 0.0, her_narrowing.final_log_std)
     assert set(fc.TABLE1) <= set(fc.TABLE1_METHODS) and set(fc.REACH_FIG4 + fc.REACH_FIG5C) <= set(fc.REACH_METHODS)
 
 
