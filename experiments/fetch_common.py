@@ -109,25 +109,25 @@ REACH_METHODS: Dict[str, Method] = {
     # is trivial and nothing is learned (experiments/README.md, session 19).
     "PCHID std 0.2": Method("ppo", dict(rl="none", init_log_std=math.log(0.2), **PCHID),
                             "PCHID alone exploring with Gaussian std 0.2 instead of PPO's initial 1"),
-    # The std-1 noise keeps a trained mean from finishing on the goal (benchmarks.reach_noise_probe: its
-    # final-step success is 1.00 at std 0.25 and 0.77 at std 1); this one starts at std 1, which collects
-    # the large steps that make non-trivial pairs, and narrows to DDPG's 0.2 by the last iteration.
-    "PCHID std 1 to 0.2": Method("ppo", dict(rl="none", final_log_std=math.log(0.2), **PCHID),
-                                 "PCHID alone, exploration std narrowing log-linearly from 1 to 0.2 over the run"),
-    # PPO's learned log-std barely moves in 200 episodes (-0.01 at episode 200), so PCHID+HER acts with
-    # std ~1 as PCHID does; this one schedules PPO's log-std the same way (PPO no longer learns it).
-    "PCHID+HER std 1 to 0.2": Method("ppo", dict(HER, combine="joint", final_log_std=math.log(0.2), **PCHID),
-                                     "PCHID+HER, PPO's std scheduled from 1 to 0.2 instead of learned"),
-    # Fig. 5c's two combinations under the same schedule.
-    "PCHID+PPO std 1 to 0.2": Method("ppo", dict(combine="joint", final_log_std=math.log(0.2), **PCHID),
-                                     "joint training, PPO's std scheduled from 1 to 0.2"),
-    "PCHID+PPO average std 1 to 0.2": Method("ppo", dict(combine="average", hid_weight=0.5,
-                                                         final_log_std=math.log(0.2), **PCHID),
-                                             "averaged outputs (w = 0.5), PPO's std scheduled from 1 to 0.2"),
-    # Its control: the same schedule without PCHID.
-    "PPO+HER std 1 to 0.2": Method("ppo", dict(HER, final_log_std=math.log(0.2)),
-                                   "PPO+HER, its std scheduled from 1 to 0.2 instead of learned"),
 }
+# Beyond the paper: the std schedule.  PCHID's acting noise is std 1 in the unit action box (PPO's initial
+# log-std, which PPO's own learning barely moves in 200 episodes: -0.01 at episode 200), and the std-1 noise
+# keeps a trained mean from finishing on the goal (benchmarks.reach_noise_probe: its final-step success is
+# 1.00 at std 0.25 and 0.77 at std 1).  Each "<method> std 1 to 0.2" is that method with the log-std
+# scheduled instead: it starts at std 1, which collects the large steps that make non-trivial pairs, and
+# narrows log-linearly to DDPG's 0.2 by the last iteration (PPO no longer learns it).  "PPO+HER" is the
+# control: the same schedule without PCHID.
+STD_SCHEDULE = dict(final_log_std=math.log(0.2))
+REACH_METHODS.update({
+    f"{name} std 1 to 0.2": Method(REACH_METHODS[name].family, {**REACH_METHODS[name].overrides, **STD_SCHEDULE}, note)
+    for name, note in (
+        ("PCHID", "PCHID alone, exploration std narrowing log-linearly from 1 to 0.2 over the run"),
+        ("PCHID+HER", "PCHID+HER, PPO's std scheduled from 1 to 0.2 instead of learned"),
+        ("PCHID+PPO", "joint training, PPO's std scheduled from 1 to 0.2"),
+        ("PCHID+PPO average", "averaged outputs (w = 0.5), PPO's std scheduled from 1 to 0.2"),
+        ("PPO+HER", "PPO+HER, its std scheduled from 1 to 0.2 instead of learned"),
+    )
+})
 REACH_FIG4 = ["PPO", "PPO r10", "PPO+HER", "PCHID", "PCHID+PPO", "PCHID+HER"]
 REACH_FIG5C = ["PCHID+PPO", "PCHID+PPO average", "PCHID"]
 REACH_PAPER = {"PCHID": ">= 0.97 training success by episode 200 (0.83 at 100)",
