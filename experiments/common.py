@@ -430,11 +430,12 @@ def write_outputs(run_dir: Path, experiment: str, config: Any, results: Dict[str
                 lines[m] = curve(x, per_seed)
         if not lines:
             continue
-        curves_out[title] = lines
         ylabel = {"eval_success": "success rate", "train_return": "episode return",
                   "train_success": "training success rate", "test_accuracy": "TEST accuracy",
                   "test_recall": "TEST recall"}[fig["metric"]]
         xlabel = {"episodes": "episodes", "env_steps": "env steps per seed"}[x_axis]
+        # each line carries its axes, so experiments.plot can redraw the figure with the same labels
+        curves_out[title] = {m: {**line, "xlabel": xlabel, "ylabel": ylabel} for m, line in lines.items()}
         if runs.is_primary():
             runs.plot_curves(run_dir / fig["file"], title, xlabel, ylabel, lines, fig.get("reference"))
     if runs.is_primary():

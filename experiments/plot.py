@@ -189,13 +189,32 @@ def markdown_table(experiment: str, rows: List[Dict[str, Any]]) -> str:
     return "\n".join(out) + "\n"
 
 
-def _ylabel(title: str) -> str:
+def axis_labels(group: List[Dict[str, Any]], title: str) -> Tuple[str, str]:
+    """(x, y) axis labels of a figure: as stored with its lines in curves.json; for folders written
+    before the labels were stored, guessed from the title."""
+    for run in group:
+        for line in run["curves"].get(title, {}).values():
+            if "ylabel" in line:
+                return line.get("xlabel", "episodes"), line["ylabel"]
     t = title.lower()
     for word, label in (("accuracy", "TEST accuracy"), ("recall", "TEST recall"), ("success", "success rate"),
                         ("return", "episode return")):
         if word in t:
-            return label
-    return "value"
+            return "episodes", label
+    return "episodes", "value"
+
+
+def shared_seed_methods(group: List[Dict[str, Any]]) -> List[str]:
+    """Methods found in several folders run with the same base --seed (the same seeds, pooled twice).
+    Folders of different methods may share a seed: nothing is pooled across methods."""
+    seen: Dict[Tuple[str, Any], int] = {}
+    for run in group:
+        seed = run["summary"].get("config", {}).get("seed")
+        if seed is None:
+            continue
+        for method in set(run["methods"]) | set(run["live"]) | set(run["summary"].get("methods", {})):
+            seen[method, seed] = seen.get((method, seed), 0) + 1
+    return sorted({method for (method, _), n in seen.items() if n > 1})
 
 
 def slug(text: str) -> str:
@@ -221,10 +240,9 @@ def main(argv: Optional[Sequence[str]] = None) -> Dict[str, Any]:
     prefix = len(experiments) > 1
     written, tables = [], []
     for experiment, group in experiments.items():
-        seeds = [run["summary"].get("config", {}).get("seed") for run in group]
-        if len(group) > 1 and len({s for s in seeds if s is not None}) < len([s for s in seeds if s is not None]):
-            print(f"warning: {experiment}: several run folders share a base --seed; their seeds are pooled "
-                  f"as if independent", file=sys.stderr)
+        for method in shared_seed_methods(group):
+            print(f"warning: {experiment}: several run folders of {method!r} share a base --seed; their seeds "
+                  f"are pooled as if independent", file=sys.stderr)
         titles: List[str] = []
         for run in group:
             titles += [t for t in run["curves"] if t not in titles]
@@ -232,7 +250,7 @@ def main(argv: Optional[Sequence[str]] = None) -> Dict[str, Any]:
             lines = figure_lines(group, title)
             if lines:
                 path = out / ((slug(experiment) + "_" if prefix else "") + slug(title) + ".png")
-                runs.plot_curves(path, title, "episodes", _ylabel(title), lines)
+                runs.plot_curves(path, title, *axis_labels(group, title), lines)
                 written.append(path)
         lines = eval_lines(group)
         if lines:

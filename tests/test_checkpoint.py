@@ -347,10 +347,11 @@ def test_cli_resume_reads_the_saved_config(tmp_path, capsys):
 
 # ------------------------------------------------------------------ plots
 
-def test_plot_cli_pools_run_folders(tiny, reference, tmp_path, capsys):
+def test_plot_cli_pools_run_folders(tiny, reference, tmp_path, capsys, monkeypatch):
     env, trainer, _ = tiny
     _, _, metrics = reference
-    figures = {"Fig X: success": {"file": "figx.png", "metric": "eval_success", "methods": ["tiny", "half"]},
+    # "Fig X" names no metric: its y label must come from curves.json, not from the title
+    figures = {"Fig X": {"file": "figx.png", "metric": "eval_success", "methods": ["tiny", "half"]},
                "Fig Y: return": {"file": "figy.png", "metric": "train_return", "methods": ["tiny"], "smooth": 2}}
     dirs = []
     for name, sl in (("a", slice(0, 1)), ("b", slice(1, 2))):  # the two seeds as two run folders
@@ -360,19 +361,34 @@ def test_plot_cli_pools_run_folders(tiny, reference, tmp_path, capsys):
         results = {"tiny": common.summarise(env, trainer.config, part, 1.0, 1)}
         (d / "methods").mkdir()
         runs.write_json(d / "methods" / "tiny.json", results["tiny"])
-        common.write_outputs(d, "tinyexp", {"seeds": 1}, results, 1.0, figures)
+        common.write_outputs(d, "tinyexp", {"seeds": 1, "seed": 0}, results, 1.0, figures)
         dirs.append(d)
     live = runs.MetricsLog(dirs[0], "live only", 4, 24)  # a method still training: only metrics.jsonl
     live.append(0, jax.tree.map(lambda x: x[:, 0], metrics))
+    drawn = {}
+    plot_curves = runs.plot_curves
+    monkeypatch.setattr(runs, "plot_curves", lambda path, title, xlabel, ylabel, *a: (
+        drawn.__setitem__(title, (xlabel, ylabel)), plot_curves(path, title, xlabel, ylabel, *a)))
     out = plot.main([str(d) for d in dirs] + ["--out", str(tmp_path / "plots")])
-    for f in ("fig_x_success.png", "fig_y_return.png", "eval_success.png", "results.md"):
+    for f in ("fig_x.png", "fig_y_return.png", "eval_success.png", "results.md"):
         assert (tmp_path / "plots" / f).stat().st_size > 0, f
+    assert drawn["Fig X"] == ("episodes", "success rate") and drawn["Fig Y: return"] == ("episodes", "episode return")
+    printed = capsys.readouterr()
+    # both folders ran "tiny" from base seed 0: the same seeds would be pooled twice
+    assert "folders of 'tiny' share a base --seed" in printed.err
     table = (tmp_path / "plots" / "results.md").read_text()
     final = np.asarray(metrics["eval_success"])[:, -1]
     assert "| method | seeds | final eval success |" in table
     assert f"| tiny | 2 | {final.mean():.3f} ± {final.std():.3f} |" in table  # pooled over both folders
-    assert "| live only | 2 |" in table and table in capsys.readouterr().out
+    assert "| live only | 2 |" in table and table in printed.out
     assert out["plots"]
+    # folders of different methods may share a base seed: no warning
+    summary = json.loads((dirs[1] / "summary.json").read_text())
+    summary["methods"] = {"other": summary["methods"].pop("tiny")}
+    (dirs[1] / "summary.json").write_text(json.dumps(summary))
+    (dirs[1] / "methods" / "tiny.json").rename(dirs[1] / "methods" / "other.json")
+    plot.main([str(d) for d in dirs] + ["--out", str(tmp_path / "plots2")])
+    assert "share a base --seed" not in capsys.readouterr().err
     with pytest.raises(SystemExit) as e:
         (tmp_path / "notarun").mkdir()
         plot.main([str(tmp_path / "notarun")])
