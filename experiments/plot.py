@@ -23,6 +23,7 @@ import argparse
 import json
 import re
 import sys
+from collections import Counter
 from pathlib import Path
 from typing import Any, Dict, List, Optional, Sequence, Tuple
 
@@ -132,13 +133,14 @@ def eval_lines(group: List[Dict[str, Any]]) -> Dict[str, Dict[str, list]]:
     return lines
 
 
+def run_methods(run: Dict[str, Any]) -> List[str]:
+    """Every method a run folder has: finished (summary.json, methods/) or still training (live log)."""
+    return list(dict.fromkeys([*run["summary"].get("methods", {}), *run["methods"], *run["live"]]))
+
+
 def table_rows(group: List[Dict[str, Any]]) -> List[Dict[str, Any]]:
     """Per method: seeds, final success and last-100 return (pooled), K, env steps, wall clock."""
-    methods: List[str] = []
-    for run in group:
-        for m in list(run["summary"].get("methods", {})) + list(run["methods"]) + list(run["live"]):
-            if m not in methods:
-                methods.append(m)
+    methods = list(dict.fromkeys(m for run in group for m in run_methods(run)))
     rows = []
     for method in methods:
         finals, ret, ks, steps, wall, runs_used = [], [], [], [], 0.0, []
@@ -207,14 +209,9 @@ def axis_labels(group: List[Dict[str, Any]], title: str) -> Tuple[str, str]:
 def shared_seed_methods(group: List[Dict[str, Any]]) -> List[str]:
     """Methods found in several folders run with the same base --seed (the same seeds, pooled twice).
     Folders of different methods may share a seed: nothing is pooled across methods."""
-    seen: Dict[Tuple[str, Any], int] = {}
-    for run in group:
-        seed = run["summary"].get("config", {}).get("seed")
-        if seed is None:
-            continue
-        for method in set(run["methods"]) | set(run["live"]) | set(run["summary"].get("methods", {})):
-            seen[method, seed] = seen.get((method, seed), 0) + 1
-    return sorted({method for (method, _), n in seen.items() if n > 1})
+    seeds = [(run, run["summary"].get("config", {}).get("seed")) for run in group]
+    runs_of = Counter((method, seed) for run, seed in seeds if seed is not None for method in run_methods(run))
+    return sorted({method for (method, _), n in runs_of.items() if n > 1})
 
 
 def slug(text: str) -> str:

@@ -365,10 +365,13 @@ def test_plot_cli_pools_run_folders(tiny, reference, tmp_path, capsys, monkeypat
         dirs.append(d)
     live = runs.MetricsLog(dirs[0], "live only", 4, 24)  # a method still training: only metrics.jsonl
     live.append(0, jax.tree.map(lambda x: x[:, 0], metrics))
-    drawn = {}
-    plot_curves = runs.plot_curves
-    monkeypatch.setattr(runs, "plot_curves", lambda path, title, xlabel, ylabel, *a: (
-        drawn.__setitem__(title, (xlabel, ylabel)), plot_curves(path, title, xlabel, ylabel, *a)))
+    drawn, plot_curves = {}, runs.plot_curves
+
+    def recording_plot_curves(path, title, xlabel, ylabel, *rest):
+        drawn[title] = (xlabel, ylabel)
+        plot_curves(path, title, xlabel, ylabel, *rest)
+
+    monkeypatch.setattr(runs, "plot_curves", recording_plot_curves)
     out = plot.main([str(d) for d in dirs] + ["--out", str(tmp_path / "plots")])
     for f in ("fig_x.png", "fig_y_return.png", "eval_success.png", "results.md"):
         assert (tmp_path / "plots" / f).stat().st_size > 0, f
