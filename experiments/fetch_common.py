@@ -132,6 +132,8 @@ REACH_FIG4 = ["PPO", "PPO r10", "PPO+HER", "PCHID", "PCHID+PPO", "PCHID+HER"]
 REACH_FIG5C = ["PCHID+PPO", "PCHID+PPO average", "PCHID"]
 REACH_PAPER = {"PCHID": ">= 0.97 training success by episode 200 (0.83 at 100)",
                "PCHID+HER": "1.00 training success by episode ~216", "PPO": "stays ~0.14", "PPO+HER": "stays ~0.14"}
+# a std-schedule variant is compared with the paper's claim for its base method
+REACH_PAPER.update({f"{name} std 1 to 0.2": f"{name}: {REACH_PAPER[name]}" for name in ("PCHID", "PCHID+HER", "PPO+HER")})
 
 
 def available(methods: Mapping[str, Method]) -> Dict[str, Method]:

@@ -145,12 +145,13 @@ gt_random|PCHID ground truth|--hid-epsilon 1.0}" bash "$0" gridworld_race ;;
       fi ;;
     fetch_check)
       # Issue-4 checks that fit a short call (~5 min on one H100, FETCH_CHECK_LIMIT): the GPU gain
-      # of the Fetch-specialised kinematics (on/off at 16k envs) and of 10 substeps with 4 line-search
-      # iterations (parity in envs/fetch/README.md), Push and PickAndPlace parity
-      # beside the C engine, the offscreen render.
+      # of the Fetch-specialised kinematics (on/off at 16k envs), the cost of the exact finger-table
+      # contacts (off: MJX's own) and the gain of 10 substeps with 4 line-search iterations (parity
+      # in envs/fetch/README.md), Push and PickAndPlace parity beside the C engine, the offscreen render.
       par "${FETCH_CHECK_LIMIT:-280}" <<'JOBS'
 push16k||benchmarks.fetch_throughput --T 10 --runs FetchPush:16384
 push16k_mjx_kinematics||benchmarks.fetch_throughput --T 10 --runs FetchPush:16384:fast_kinematics=False
+push16k_mjx_contacts||benchmarks.fetch_throughput --T 10 --runs FetchPush:16384:exact_finger_table=False
 push16k_sub10_ls4||benchmarks.fetch_throughput --T 10 --runs FetchPush:16384:substeps=10,ls_iterations=4
 parity_push||benchmarks.fetch_parity --host --tasks FetchPush
 parity_pnp||benchmarks.fetch_parity --host --tasks FetchPickAndPlace

@@ -209,9 +209,9 @@ def test_push_random_actions_match_reference():
         if t + 1 < touch:  # after contact the trajectories drift apart (chaotic contact)
             obj_err_pre = max(obj_err_pre, np.abs(o[3:6] - ref[t + 1, 3:6]).max())
             host_err = max(host_err, np.abs(o[:6] - h[:6]).max())
-    # MJX vs MuJoCo C differ by < 1 mm here: the fingers rest on the table and MJX's box-box
-    # collider returns a different contact set (4 points) than C's (up to 8)
-    assert grip_err < 3e-3 and obj_err_pre < 1e-3 and host_err < 2e-3, (grip_err, obj_err_pre, host_err)
+    # Before the block is touched MJX follows MuJoCo C to ~5e-7 m (the fingers rest on the table:
+    # with MJX's own box-box contacts it was 0.8 mm; envs/fetch/contacts.py)
+    assert grip_err < 3e-3 and obj_err_pre < 1e-3 and host_err < 1e-5, (grip_err, obj_err_pre, host_err)
 
 
 def test_push_scripted_success_matches_reference():
@@ -224,6 +224,71 @@ def test_push_scripted_success_matches_reference():
             st = step(st, policy(scripted.push, st, t))
         same += float(st.info["is_success"]) == f["scr_success"][e]
     assert same >= 2
+
+
+def test_exact_finger_table_contacts_match_mujoco_c():
+    """``envs.fetch.contacts``: at a state of Push random episode 6 where both fingers lie on the
+    table (step 32), the rewritten finger-table contacts are MuJoCo C's (same points, distances,
+    normals), and the constrained accelerations follow C's, where MJX's own box-box contacts
+    miss one finger and give accelerations up to 3x off."""
+    import mujoco
+    from mujoco import mjx
+
+    from envs.fetch import contacts, kinematics, model as fm
+
+    f = fixture("FetchPush")
+    host = HostFetch("FetchPush")
+    m, d = host.m, host.d
+    host.reset_to(f["rand_object_xy"][6], f["rand_goal"][6])
+    for a in f["rand_actions"][6][:32]:
+        host.step(a)
+    mujoco.mj_forward(m, d)
+    margin = 1e-3  # the finger-table pairs' margin
+    name = lambda g: mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, int(g))
+    c_contacts = sorted((name(c.geom1), float(c.pos[0]), float(c.pos[1]), float(c.pos[2]), float(c.dist))
+                        for c in d.contact[:d.ncon] if "finger" in name(c.geom1) and name(c.geom2) == "table0")
+    assert len(c_contacts) == 7  # 3 + 4 corners within the margin
+
+    mx = mjx.put_model(m)
+    fix = contacts.make_finger_table_contacts(m, fm.FINGER_GEOMS, fm.TABLE_BODY)
+
+    def forward(after_collision):
+        fwd = kinematics.make_fwd_position(mx, lambda x: mjx.kinematics(mx, x), after_collision)
+
+        def run(x):
+            x = mjx.fwd_acceleration(mx, mjx.fwd_actuation(mx, mjx.fwd_velocity(mx, fwd(x))))
+            return mjx.solve(mx, x)
+        with jax.default_matmul_precision("highest"):
+            return jax.jit(run)(mjx.put_data(m, d))
+
+    fixed, plain = forward(fix), forward(None)
+    con = fixed._impl.contact
+    geoms, dist, pos, frame = (np.asarray(x) for x in (con.geom, con.dist, con.pos, con.frame))
+    table = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "table0")
+    for finger in fm.FINGER_GEOMS:  # the host-side slot layout is MJX's
+        g = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, finger)
+        slots = contacts.contact_slots(m, g, table)
+        assert len(slots) == 4 and (geoms[slots] == [g, table]).all()
+    ours = sorted((name(g1), float(p[0]), float(p[1]), float(p[2]), float(dd))
+                  for (g1, g2), dd, p in zip(geoms, dist, pos)
+                  if "finger" in name(g1) and name(g2) == "table0" and dd <= margin)
+    assert [o[0] for o in ours] == [c[0] for c in c_contacts]
+    np.testing.assert_allclose([o[1:] for o in ours], [c[1:] for c in c_contacts], atol=2e-5)
+    finger_rows = [i for i, (g1, g2) in enumerate(geoms) if "finger" in name(g1) and name(g2) == "table0"]
+    np.testing.assert_allclose(frame[finger_rows, 0], np.tile([0.0, 0.0, -1.0], (8, 1)), atol=1e-6)
+    qacc_c = d.qacc[:9]
+    err = lambda x: np.abs(np.asarray(x.qacc[:9]) - qacc_c).max() / np.abs(qacc_c).max()
+    assert err(fixed) < 0.05 < 0.5 < err(plain), (err(fixed), err(plain))
+
+
+def test_exact_finger_table_contacts_reject_bad_geoms():
+    from envs.fetch import contacts
+
+    m = HostFetch("FetchReach").m
+    with pytest.raises(ValueError, match="not a box geom"):
+        contacts.make_finger_table_contacts(m, ["no_such_finger"], "table0")
+    with pytest.raises(ValueError, match="not a box geom"):
+        contacts.make_finger_table_contacts(m, ["robot0:r_gripper_finger_link"], "floor0")
 
 
 # ------------------------------------------------------------------ FetchPickAndPlace

@@ -107,6 +107,9 @@ def test_method_choices():
         fig5c = fc.method_config(fc.REACH_METHODS[name], fetch_reach.ReachExperiment())
         assert (fig5c.combine, fig5c.her_prob, fig5c.final_log_std) == (combine, 0.0, her_narrowing.final_log_std)
     assert set(fc.TABLE1) <= set(fc.TABLE1_METHODS) and set(fc.REACH_FIG4 + fc.REACH_FIG5C) <= set(fc.REACH_METHODS)
+    # results.md's paper column: a std-schedule variant shows its base method's claim, named
+    assert set(fc.REACH_PAPER) <= set(fc.REACH_METHODS)
+    assert fc.REACH_PAPER["PCHID std 1 to 0.2"] == "PCHID: " + fc.REACH_PAPER["PCHID"]
 
 
 def test_sequential_batching_equals_vmap():

@@ -28,6 +28,7 @@ from mujoco.mjx._src import math as mjx_math
 from mujoco.mjx._src import support as mjx_support
 
 from envs.core import Box, EnvConfig, EnvSpec, GoalEnv, State
+from envs.fetch import contacts as fc
 from envs.fetch import kinematics as fk
 from envs.fetch import model as fm
 
@@ -44,7 +45,12 @@ class FetchConfig(EnvConfig):
     fast_kinematics: use the Fetch-specialised forward kinematics (``envs/fetch/kinematics.py``,
         the same outputs as ``mjx.kinematics`` to float32 rounding, faster) in the physics
         step, the action's mocap target and the observation; False runs MJX's generic
-        ``mjx.kinematics`` / ``mjx.fwd_position`` (for checking).
+        ``mjx.kinematics`` (for checking), and ``mjx.fwd_position`` itself when
+        ``exact_finger_table`` is off too.
+    exact_finger_table: rewrite the finger-table contacts after MJX's collision stage as
+        MuJoCo C finds them (``envs/fetch/contacts.py``): MJX's box-box collider misplaces
+        them, and the gripper then ends 4-5 mm from the C engine after one touch of the
+        table; False keeps MJX's own (measured in envs/fetch/README.md).
     physics_limit: |qvel| above this (or any non-finite value) counts as exploded physics.
     """
 
@@ -54,6 +60,7 @@ class FetchConfig(EnvConfig):
     palm_contact: bool = fm.PhysicsOptions.palm_contact
     weld_bias: bool = True
     fast_kinematics: bool = True
+    exact_finger_table: bool = True
     physics_limit: float = 1e3
 
     def validate(self) -> None:
@@ -63,7 +70,7 @@ class FetchConfig(EnvConfig):
                 raise ValueError(f"Fetch: {name} must be a positive int, got {v!r}")
         if self.substeps > 200:
             raise ValueError(f"Fetch: substeps must be <= 200, got {self.substeps!r}")
-        for name in ("palm_contact", "weld_bias", "fast_kinematics"):
+        for name in ("palm_contact", "weld_bias", "fast_kinematics", "exact_finger_table"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"Fetch: {name} must be a bool, got {getattr(self, name)!r}")
         if not isinstance(self.physics_limit, (int, float)) or not self.physics_limit > 0:
@@ -116,11 +123,15 @@ class FetchEnv(GoalEnv):
         self.mx = mjx.put_model(m)
         self._data0 = mjx.make_data(m)
         assert m.nsensor == 0  # physics_step skips mjx.forward's (empty) sensor stages
+        fix = (fc.make_finger_table_contacts(m, fm.FINGER_GEOMS, fm.TABLE_BODY)
+               if config.exact_finger_table else None)
         if config.fast_kinematics:
             self._kinematics = fk.make_kinematics(m)
-            self._fwd_position = fk.make_fwd_position(self.mx, self._kinematics)
         else:
             self._kinematics = lambda d: mjx.kinematics(self.mx, d)
+        if config.fast_kinematics or fix is not None:
+            self._fwd_position = fk.make_fwd_position(self.mx, self._kinematics, fix)
+        else:
             self._fwd_position = lambda d: mjx.fwd_position(self.mx, d)
         self._stale_kin = not task.block_gripper
         assert m.neq == 1 and m.eq_type[0] == mujoco.mjtEq.mjEQ_WELD
@@ -276,7 +287,7 @@ class FetchEnv(GoalEnv):
         when ``config.fast_kinematics`` (see ``envs/fetch/kinematics.py``).
         """
         m = self.mx
-        if not (self.config.weld_bias or self.config.fast_kinematics):
+        if not (self.config.weld_bias or self.config.fast_kinematics or self.config.exact_finger_table):
             return mjx.step(m, d)
         d = self._fwd_position(d)
         d = mjx.fwd_velocity(m, d)

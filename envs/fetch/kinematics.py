@@ -224,9 +224,12 @@ def make_kinematics(m: mujoco.MjModel) -> Callable[[mjx.Data], mjx.Data]:
     return kinematics
 
 
-def make_fwd_position(mx: mjx.Model, kinematics: Callable[[mjx.Data], mjx.Data]) -> Callable[[mjx.Data], mjx.Data]:
+def make_fwd_position(mx: mjx.Model, kinematics: Callable[[mjx.Data], mjx.Data],
+                      after_collision: Optional[Callable[[mjx.Data], mjx.Data]] = None
+                      ) -> Callable[[mjx.Data], mjx.Data]:
     """``mjx.fwd_position(mx, d)`` with ``kinematics`` (from :func:`make_kinematics`) in place of
-    ``smooth.kinematics``.
+    ``smooth.kinematics``, and ``after_collision`` (e.g. ``envs.fetch.contacts``) run on the
+    contacts before the constraints are made from them.
 
     Same stages, same order as ``mujoco.mjx._src.forward.fwd_position`` (MJX 3.17).
     """
@@ -241,6 +244,8 @@ def make_fwd_position(mx: mjx.Model, kinematics: Callable[[mjx.Data], mjx.Data])
             d = smooth.tendon_armature(mx, d)
             d = smooth.factor_m(mx, d)
             d = collision_driver.collision(mx, d)
+            if after_collision is not None:
+                d = after_collision(d)
             d = constraint.make_constraint(mx, d)
             d = smooth.transmission(mx, d)
         return d
