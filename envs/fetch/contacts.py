@@ -70,11 +70,11 @@ def make_finger_table_contacts(m: mujoco.MjModel, fingers: Sequence[str],
         if f < 0 or m.geom_type[f] != box:
             raise ValueError(f"make_finger_table_contacts: {name!r} is not a box geom of the model")
         slots = contact_slots(m, f, t)
-        if len(slots) != 4:
-            raise ValueError(f"make_finger_table_contacts: expected 4 MJX contact slots for "
-                             f"({name}, {table}), found {len(slots)} (is the pair in the model?)")
+        if len(slots) != 4 or list(slots) != list(range(slots[0], slots[0] + 4)):
+            raise ValueError(f"make_finger_table_contacts: expected 4 consecutive MJX contact slots for "
+                             f"({name}, {table}), found {list(slots)} (is the pair in the model?)")
         corners = jnp.asarray(_SIGNS * m.geom_size[f], jnp.float32)  # (8, 3) in the finger's frame
-        per_finger.append((f, jnp.asarray(slots), corners))
+        per_finger.append((f, int(slots[0]), corners))
 
     def fix(d: mjx.Data) -> mjx.Data:
         c = d._impl.contact
@@ -82,7 +82,9 @@ def make_finger_table_contacts(m: mujoco.MjModel, fingers: Sequence[str],
         t_pos, t_mat = d.geom_xpos[t], d.geom_xmat[t]
         up = t_mat[:, 2]
         normal_frame = mjx_math.make_frame(-up)  # normal from finger to table, as C's box-box
-        for f, slots, corners in per_finger:
+        # The slots are written as static slices: scattering at index arrays made a CPU env step
+        # 1.8x slower (69 against 38 ms with MJX's own contacts; slices: 27 ms, 2026-12-21).
+        for f, first, corners in per_finger:
             world = d.geom_xpos[f] + corners @ d.geom_xmat[f].T           # (8, 3)
             _, low = jax.lax.top_k(-(world @ up), 4)                      # the four lowest corners
             world = world[low]
@@ -90,9 +92,9 @@ def make_finger_table_contacts(m: mujoco.MjModel, fingers: Sequence[str],
             over_top = jnp.all(jnp.abs(local[:, :2]) <= table_half[:2], axis=-1)
             depth = local[:, 2] - table_half[2]                          # < 0: below the top face
             dd = jnp.where(over_top, depth, INACTIVE)
-            dist = dist.at[slots].set(dd)
-            pos = pos.at[slots].set(world - 0.5 * depth[:, None] * up)
-            frame = frame.at[slots].set(jnp.broadcast_to(normal_frame, (4, 3, 3)))
+            dist = jax.lax.dynamic_update_slice(dist, dd, (first,))
+            pos = jax.lax.dynamic_update_slice(pos, world - 0.5 * depth[:, None] * up, (first, 0))
+            frame = jax.lax.dynamic_update_slice(frame, jnp.broadcast_to(normal_frame, (4, 3, 3)), (first, 0, 0))
         return d.tree_replace({"_impl.contact.dist": dist, "_impl.contact.pos": pos,
                                "_impl.contact.frame": frame})
 
