@@ -12,15 +12,18 @@ in threads: one process gives every part's seconds, its share of an iteration, a
 compiling each costs.  Without it, the whole chunk is timed, and each variant re-times it with
 config overrides, so differences give the parts: ``updates_per_iteration=1`` leaves rollout +
 relabel + TEST + evaluation; ``k_max=1`` on top of it drops the Interaction TEST (1-step HID
-needs none); ``her_prob=0`` drops HER relabelling.  ``--options`` are experiment options
-(``FetchExperiment`` fields) shared by every variant; ``--variants`` are ``|``-separated groups
-of ``;``-separated trainer-config overrides.  Seeds are vmapped as in the experiments.
+needs none); ``her_prob=0`` drops HER relabelling.  ``--compile-apart`` times the chunk as
+``training.compiled_apart`` runs it, and its compile (every part at once, in threads).
+``--options`` are experiment options (``FetchExperiment`` fields) shared by every variant;
+``--variants`` are ``|``-separated groups of ``;``-separated trainer-config overrides.  Seeds are
+vmapped as in the experiments.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import json
 import time
 from pathlib import Path
@@ -29,7 +32,7 @@ import jax
 
 from benchmarks.timing import compiled, timed_calls
 from experiments import fetch_common as fc
-from hid_jax import runs
+from hid_jax import parallel, runs, training
 
 
 def parse_groups(text: str):
@@ -87,15 +90,25 @@ def time_stages(task, method_name, exp, overrides, seeds, reps, lock):
             "s_per_iteration": round(iteration, 4), "env_steps_per_s": round(steps / iteration)}
 
 
-def time_chunk(task, method_name, exp, overrides, seeds, reps, lock):
-    """Best of ``reps`` timed chunks (after a warm-up chunk; the runner state carries on)."""
+def time_chunk(task, method_name, exp, overrides, seeds, reps, lock, apart=False):
+    """Best of ``reps`` timed chunks (after a warm-up chunk; the runner state carries on).
+
+    ``apart``: the chunk as training.compiled_apart runs it (its parts compiled at once in
+    threads); ``compile_s`` is then the time until all of them are compiled."""
     config, trainer = build(task, method_name, exp, overrides)
     keys = jax.random.split(jax.random.key(0), seeds)
     runner = jax.jit(jax.vmap(trainer.init))(keys)
-    chunk, compile_s = compiled(jax.vmap(trainer.chunk), runner)
+    if apart:
+        mesh = parallel.make_mesh(jax.devices()[:1])
+        runner = parallel.put(runner, parallel.replicated(mesh))
+        t0 = time.perf_counter()
+        chunk = training.compiled_apart(trainer, mesh, jax.eval_shape(lambda r: r, runner))
+        compile_s = time.perf_counter() - t0
+    else:
+        chunk, compile_s = compiled(jax.vmap(trainer.chunk), runner)
     per_chunk, (_, m) = timed_calls(chunk, (runner,), reps, lock, carry=lambda out: out[:1], best=True)
     steps = config.eval_every * config.num_envs * fc.EPISODE_LENGTH * seeds
-    return {"task": task, "method": method_name, "overrides": overrides, "seeds": seeds,
+    return {"task": task, "method": method_name, "overrides": overrides, "seeds": seeds, "compile_apart": apart,
             "num_envs": config.num_envs, "updates_per_iteration": getattr(config, "updates_per_iteration", None),
             "iterations_per_chunk": config.eval_every, "compile_s": round(compile_s, 1),
             "s_per_chunk": round(per_chunk, 4), "s_per_iteration": round(per_chunk / config.eval_every, 5),
@@ -110,6 +123,8 @@ def main():
     p.add_argument("--variants", default="", help="'|'-separated override groups; the plain config is timed first")
     p.add_argument("--no-base", action="store_true", help="time only the variants")
     p.add_argument("--stages", action="store_true", help="time each stage of an iteration, not whole chunks")
+    p.add_argument("--compile-apart", action="store_true",
+                   help="whole chunks as training.compiled_apart runs them (parts compiled at once in threads)")
     p.add_argument("--seeds", type=int, default=1)
     p.add_argument("--reps", type=int, default=2)
     p.add_argument("--gpu-lock", default="")
@@ -120,7 +135,9 @@ def main():
     exp.validate()
     rows = []
     variants = ([] if a.no_base else [{}]) + parse_groups(a.variants)
-    timer = time_stages if a.stages else time_chunk
+    if a.stages and a.compile_apart:
+        raise SystemExit("--stages and --compile-apart exclude each other (--stages compiles the stages apart anyway)")
+    timer = time_stages if a.stages else functools.partial(time_chunk, apart=a.compile_apart)
     for overrides in variants:
         rows.append(timer(a.task, a.method, exp, overrides, a.seeds, a.reps, a.gpu_lock))
         print(json.dumps(rows[-1]), flush=True)

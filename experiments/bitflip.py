@@ -115,7 +115,7 @@ def main(argv=None) -> dict:
     configs = {name: method_config(name, exp) for name in names}
     with runs.exit_codes(run_dir), training.stop_on_signals():
         results = common.run_methods(env, configs, exp.seeds, exp.seed, parallel=exp.parallel_methods,
-                                     vmap_methods=exp.vmap_methods, run_dir=run_dir, **exp.checkpointing())
+                                     vmap_methods=exp.vmap_methods, run_dir=run_dir, **exp.run_options())
     summary = common.write_outputs(run_dir, "bitflip", exp, results, time.time() - start, FIGURES)
     refs = FIGURES["Fig 1a: HER + inverse dynamics"]["reference"]
     runs.say(f"{'method':16s} {'return(last100)':>18s} {'paper':>7s} {'eval success':>16s} {'wall s':>7s}")

@@ -50,16 +50,22 @@ class ExperimentConfig:
     methods: str = field("all", "comma-separated method names or figure keys")
     parallel_methods: int = field(1, "methods trained at once (host threads); >1 helps on a GPU")
     vmap_methods: bool = field(True, "train methods that differ only in numeric hyperparameters as one vmapped program")
+    compile_apart: bool = field(False, "compile each part of an iteration and the evaluation as its own program, all "
+                                        "at once in threads (hid_jax.training.compiled_apart; the same results; one "
+                                        "device only; slower on a 2-core CPU, see benchmarks/README.md)")
     preset: str = field("paper", "set by --preset")
 
     def validate(self) -> None:
         cli.require_positive(self, "seeds", "parallel_methods", "checkpoint_every", "keep_checkpoints")
         cli.require_exclusive(self, "resume", "overwrite")
+        if self.compile_apart:  # the device count only then: it starts the backend
+            cli.require(jax.device_count() == 1, "compile_apart", f"needs one device, this run has {jax.device_count()}")
 
-    def checkpointing(self) -> Dict[str, Any]:
-        """The checkpoint options of :func:`run_methods`."""
+    def run_options(self) -> Dict[str, Any]:
+        """The checkpoint and compile options of :func:`run_methods`."""
         return dict(resume=bool(self.resume), checkpoint_every=self.checkpoint_every,
-                    keep_checkpoints=self.keep_checkpoints, tensorboard=self.tensorboard)
+                    keep_checkpoints=self.keep_checkpoints, tensorboard=self.tensorboard,
+                    compile_apart=self.compile_apart)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -137,7 +143,7 @@ def run_methods(env, method_configs: Mapping[str, Any], seeds: int, seed: int,
                 env_steps_per_iteration: Optional[Callable[[Any], int]] = None,
                 resume: bool = False, checkpoint_every: int = 10, keep_checkpoints: int = 3,
                 tensorboard: bool = False, eval_fingerprint: Any = None,
-                vmap_methods: bool = False) -> Dict[str, Dict[str, Any]]:
+                vmap_methods: bool = False, compile_apart: bool = False) -> Dict[str, Dict[str, Any]]:
     """Train every method (all seeds in parallel under ``vmap``) with a live progress display.
 
     ``make_trainer(name, config)`` builds a method's trainer (a vmapped group builds every
@@ -170,6 +176,9 @@ def run_methods(env, method_configs: Mapping[str, Any], seeds: int, seed: int,
     numbers as one by one, for about the cost of one on a GPU that small methods leave idle.
     Such a group checkpoints as one (``checkpoints/A_+_B``); each method's result names its
     group in ``trained_with`` and carries the group's wall-clock.
+
+    ``compile_apart``: each chunk as separately compiled programs (:func:`hid_jax.training.compiled_apart`;
+    one device), the same numbers for a shorter compile.
     """
     from concurrent.futures import ThreadPoolExecutor
 
@@ -227,7 +236,7 @@ def run_methods(env, method_configs: Mapping[str, Any], seeds: int, seed: int,
                 # After the chunk's metrics reached the host; a resumed run carries its log's time on.
                 chunk_times.append(wall_s())
 
-            _, metrics = run(trainer, keys, on_chunk, checkpoint=spec)
+            _, metrics = run(trainer, keys, on_chunk, checkpoint=spec, compile_apart=compile_apart)
             metrics = parallelism.fetch(jax.block_until_ready(metrics))
             wall, done = wall_s(), []
             for name, c, m in zip(names, configs, members(metrics, 2)):

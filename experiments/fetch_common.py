@@ -396,7 +396,7 @@ def main(task: str, experiment: str, methods: Mapping[str, Method], figure_keys:
     with runs.exit_codes(run_dir), training.stop_on_signals():
         results = common.run_methods(env, configs, exp.seeds, exp.seed, parallel=exp.parallel_methods,
                                      vmap_methods=exp.vmap_methods, run_dir=run_dir, make_trainer=make_trainer, status=status,
-                                     eval_fingerprint="trainer default eval key", **exp.checkpointing())
+                                     eval_fingerprint="trainer default eval key", **exp.run_options())
     at_paper_budget = paper_steps is not None and exp.steps == paper_steps
     rows = []
     for name, r in results.items():

@@ -162,7 +162,7 @@ def main(argv=None) -> dict:
     configs = {name: method_config(name, exp) for name in names}
     with runs.exit_codes(run_dir), training.stop_on_signals():
         results = common.run_methods(env, configs, exp.seeds, exp.seed, eval_states, budget, int(jnp.max(budget)),
-                                     parallel=exp.parallel_methods, vmap_methods=exp.vmap_methods, run_dir=run_dir, **exp.checkpointing())
+                                     parallel=exp.parallel_methods, vmap_methods=exp.vmap_methods, run_dir=run_dir, **exp.run_options())
     # The paper's values are for 16x16 maps; don't draw them beside other sizes.
     figures = FIGURES if exp.size == 16 else {t: {k: v for k, v in f.items() if k != "reference"} for t, f in FIGURES.items()}
     summary = common.write_outputs(run_dir, "gridworld", exp, results, time.time() - start, figures)

@@ -473,21 +473,29 @@ def make_train(env: GoalEnv, config: ContinuousConfig, eval_key: Optional[jax.Ar
         runner, upd = jax.lax.scan(gradient_step, runner, jax.random.split(key, c.updates_per_iteration))
         return runner, {name: jnp.mean(v) for name, v in upd.items()}
 
-    def iteration(runner: Runner, _):
+    # One iteration as three parts (rollout | relabel + TEST | gradient steps): lax.scan chains
+    # them, and training.run(compile_apart=True) compiles each as its own program.
+    def collect_part(runner: Runner):
         key, k_roll, k_test, k_upd = jax.random.split(runner.key, 4)
         runner, episodes, metrics = collect(runner.replace(key=key), k_roll)
+        return runner, episodes, metrics, (k_test, k_upd)
+
+    def relabel_test_store_part(carry):
+        runner, episodes, metrics, (k_test, k_upd) = carry
         runner, test_metrics = relabel_test_store(runner, episodes, k_test)
+        return runner, {**metrics, **test_metrics}, k_upd
+
+    def update_part(carry):
+        runner, metrics, k_upd = carry
         runner, upd = update(runner, k_upd)
-        metrics.update(test_metrics)
-        metrics.update(upd)
-        metrics["k"] = runner.schedule.k.astype(jnp.float32)
+        metrics = {**metrics, **upd, "k": runner.schedule.k.astype(jnp.float32)}
         return runner.replace(iteration=runner.iteration + 1), metrics
 
     def evaluate(runner: Runner) -> Dict[str, jax.Array]:
         episodes = rollout_from(env, deterministic, bundle_of(runner), jax.random.key(0), eval_states, t_len)
         return {"eval_success": jnp.mean(episodes.success)}  # is_success at the last step
 
-    trainer = chunked_trainer(init, iteration, evaluate, c,
+    trainer = chunked_trainer(init, (collect_part, relabel_test_store_part, update_part), evaluate, c,
                               policy=lambda runner, obs: deterministic(bundle_of(runner), obs, None))
     return trainer._replace(stages={"collect": collect, "relabel_test_store": relabel_test_store,
                                     "update": update, "evaluate": evaluate})

@@ -77,8 +77,16 @@ def vmap_configs(make_train: Callable[[Any], Trainer], configs: Sequence[Any]) -
     def chunk(runner):
         return jax.vmap(lambda row, r: traced(row).chunk(r), axis_size=n)(values, runner)
 
+    def stacked(piece: Callable[[Trainer], Callable]) -> Callable:
+        """One of the trainer's pieces (an iteration part, the evaluation), mapped over the configs."""
+        return lambda x: jax.vmap(lambda row, x: piece(traced(row))(x), axis_size=n)(values, x)
+
+    parts = None
+    if base.iteration_parts is not None:
+        parts = tuple(stacked(lambda t, i=i: t.iteration_parts[i]) for i in range(len(base.iteration_parts)))
+    evaluate = None if base.evaluate is None else stacked(lambda t: t.evaluate)
     return Trainer(init=init, chunk=chunk, config=base.config, num_chunks=base.num_chunks, policy=None,
-                   stacked_axes=1)
+                   stacked_axes=1, iteration_parts=parts, evaluate=evaluate)
 
 
 def split(tree: Any, num_configs: int, axis: int = 2) -> List[Any]:

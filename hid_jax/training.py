@@ -14,6 +14,13 @@ and stop.  Resuming restores exactly those and continues the same loop, so a res
 is bit-identical to an uninterrupted one on the same devices.  Nothing runs on the host
 inside a chunk.
 
+``run(..., compile_apart=True)`` (one device) runs the same chunk as separately compiled
+programs: each part of an iteration (``Trainer.iteration_parts``) and the evaluation, all
+compiled at once in threads, the iterations called from the host.  The values are the same
+(tested on the CPU: bit for bit).  It is for GPU hosts with many cores, where each of a Fetch
+chunk's parts (rollout, Interaction TEST, evaluation: each traces MJX) can compile on its own
+core; on a 2-core CPU the FetchPush chunk compiles and runs slower this way (``benchmarks/README.md``).
+
 Every run is data parallel over a device mesh (``run(..., mesh=...)`` or ``devices=...``,
 default all devices; one device is the same program): see :mod:`hid_jax.parallel`.
 """
@@ -23,7 +30,8 @@ from __future__ import annotations
 import contextlib
 import signal
 import threading
-from typing import Any, Callable, Dict, NamedTuple, Optional, Sequence, Tuple
+from concurrent.futures import ThreadPoolExecutor
+from typing import Any, Callable, Dict, NamedTuple, Optional, Sequence, Tuple, Union
 
 import jax
 import jax.numpy as jnp
@@ -49,20 +57,46 @@ class Trainer(NamedTuple):
     # benchmarks that time each part (hid_jax.continuous: collect, relabel_test_store, update,
     # evaluate; hid_jax.ppo: collect, evaluate).
     stages: Optional[Dict[str, Callable]] = None
+    # The chunk's pieces for run(..., compile_apart=True): one iteration as a chain of parts,
+    # part_0(runner) -> x_1, ..., part_n(x_n) -> (runner, metrics), and the evaluation.
+    iteration_parts: Optional[Tuple[Callable, ...]] = None
+    evaluate: Optional[Callable[[Any], Dict[str, jax.Array]]] = None
 
 
-def chunked_trainer(init: Callable[[jax.Array], Any], iteration: Callable[[Any, Any], Tuple[Any, Dict]],
+def chunked_trainer(init: Callable[[jax.Array], Any],
+                    iteration: Union[Callable[[Any, Any], Tuple[Any, Dict]], Sequence[Callable]],
                     evaluate: Callable[[Any], Dict[str, jax.Array]], config: Any,
                     policy: Optional[Callable[[Any, Any], jax.Array]] = None) -> Trainer:
     """The :class:`Trainer` whose chunk is ``config.eval_every`` iterations in ``lax.scan``
-    followed by ``evaluate``: ``{"train": per-iteration metrics, **evaluate(runner)}``."""
+    followed by ``evaluate``: ``{"train": per-iteration metrics, **evaluate(runner)}``.
+
+    ``iteration`` is ``(runner, _) -> (runner, metrics)``, or the chain of parts it is made of
+    (:attr:`Trainer.iteration_parts`), which ``compile_apart`` compiles one by one.
+    """
+    parts = (lambda runner: iteration(runner, None),) if callable(iteration) else tuple(iteration)
+    if not parts:
+        raise ValueError("chunked_trainer: the iteration has no parts")
+
+    def one_iteration(runner, _):
+        return chain(parts)(runner)
 
     def chunk(runner):
-        runner, metrics = jax.lax.scan(iteration, runner, None, length=config.eval_every)
+        runner, metrics = jax.lax.scan(one_iteration, runner, None, length=config.eval_every)
         return runner, {"train": metrics, **evaluate(runner)}
 
     return Trainer(init=init, chunk=chunk, config=config, num_chunks=config.num_iterations // config.eval_every,
-                   policy=policy)
+                   policy=policy, iteration_parts=parts, evaluate=evaluate)
+
+
+def chain(parts: Sequence[Callable]) -> Callable:
+    """``x -> parts[-1](...parts[0](x))``: an iteration from its parts."""
+
+    def chained(x):
+        for part in parts:
+            x = part(x)
+        return x
+
+    return chained
 
 
 # ------------------------------------------------------------------ stopping on signals
@@ -192,9 +226,54 @@ def _constrain(tree, shardings):
     return jax.tree.map(jax.lax.with_sharding_constraint, tree, shardings)
 
 
+def compiled_apart(trainer: Trainer, mesh: jax.sharding.Mesh, abstract_runner: Any) -> Callable:
+    """The chunk of ``jitted(trainer, mesh)`` as separately compiled programs: each of
+    ``trainer.iteration_parts`` and ``trainer.evaluate`` (seeds vmapped), compiled at once in
+    threads (XLA's compiles release the GIL), then called ``eval_every`` times from the host.
+
+    Same values as the one-program chunk (tested), for a compile about as long as the slowest
+    part's.  One device only: every value then has the one replicated placement, so the
+    programs can be compiled ahead of time from shapes alone.  Unlike :func:`jitted`'s chunk,
+    nothing is cached: each call compiles again.
+    """
+    if parallel.num_shards(mesh) != 1:
+        raise ValueError(f"compile_apart needs a one-device mesh, got {parallel.num_shards(mesh)} devices "
+                         f"(the parts' placements are not worked out for several)")
+    if trainer.iteration_parts is None or trainer.evaluate is None:
+        raise ValueError("compile_apart: this trainer has no iteration_parts / evaluate "
+                         "(build it with training.chunked_trainer)")
+    rep = parallel.replicated(mesh)
+    placed = lambda tree: jax.tree.map(lambda s: jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=rep), tree)
+    programs = [jax.jit(jax.vmap(part)) for part in trainer.iteration_parts] + [jax.jit(jax.vmap(trainer.evaluate))]
+    inputs, x = [], abstract_runner
+    for part in programs[:-1]:
+        inputs.append(x)
+        x = jax.eval_shape(part, x)
+    inputs.append(abstract_runner)  # the evaluation sees the runner an iteration returns (scan invariant)
+
+    def compile_one(program_and_input):
+        program, abstract = program_and_input
+        with jax.set_mesh(mesh):
+            return program.lower(placed(abstract)).compile()
+
+    with ThreadPoolExecutor(len(programs)) as pool:
+        *parts, evaluate = pool.map(compile_one, zip(programs, inputs))
+    stack_axis = 1 + trainer.stacked_axes  # where lax.scan puts the iteration axis: after seeds (and configs)
+
+    def chunk(runner):
+        history = []
+        for _ in range(trainer.config.eval_every):
+            runner, metrics = chain(parts)(runner)
+            history.append(metrics)
+        train = jax.tree.map(lambda *xs: jnp.stack(xs, axis=stack_axis), *history)
+        return runner, {"train": train, **evaluate(runner)}
+
+    return chunk
+
+
 def run(trainer: Trainer, keys: jax.Array, on_chunk: Optional[Callable[[int, Dict], None]] = None,
         checkpoint: Optional[Any] = None, mesh: Optional[jax.sharding.Mesh] = None,
-        devices: Optional[Sequence[Any]] = None):
+        devices: Optional[Sequence[Any]] = None, compile_apart: bool = False):
     """Train all seeds (``keys``, one per seed) in parallel; returns (runner, stacked metrics).
 
     Host work happens only between jitted chunks (``on_chunk(i, metrics)`` for each new
@@ -212,6 +291,7 @@ def run(trainer: Trainer, keys: jax.Array, on_chunk: Optional[Callable[[int, Dic
     not divide over the devices raise ValueError before anything compiles.  With several
     processes every process makes this same call with the same ``keys`` (checked: ValueError
     otherwise); the returned buffers then span the processes (:func:`hid_jax.parallel.fetch`).
+    ``compile_apart``: the chunk as separately compiled programs (:func:`compiled_apart`, one device).
     """
     if mesh is not None and devices is not None:
         raise ValueError("run: give mesh or devices, not both")
@@ -243,6 +323,8 @@ def run(trainer: Trainer, keys: jax.Array, on_chunk: Optional[Callable[[int, Dic
         else:
             runner, start, history = fresh(), 0, []
     try:
+        if compile_apart and start < trainer.num_chunks:  # after the restore: a refused resume compiles nothing
+            chunk = compiled_apart(trainer, mesh, abstract)
         if stop_requested() is not None and start < trainer.num_chunks:  # stopped before this run began
             raise Interrupted(stop_requested(), start, manager is not None and start > 0,
                               str(checkpoint.directory) if manager is not None else None)

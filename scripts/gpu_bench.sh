@@ -40,6 +40,12 @@ par() {
   unset GPU_LOCK_WAIT_FOR
   for f in "$dir"/*.log; do echo "--- $f"; grep -v -i -E "warning|warp" "$f" | tail -8; done
 }
+# The FetchPush PEHID layout of the fetch_train / fetch_parts / fetch_levers / fetch_compile parts
+# (FETCH_OPTS overrides it), and the same options as the "k=v;..." of benchmarks.fetch_train_speed.
+FETCH_DEFAULT_OPTS="--num-envs 256 --steps 1280000 --eval-every 10 --updates-per-iteration 200 --batch-size 4096 --test-fraction 0.25"
+fetch_kv() {
+  python3 -c "import sys;a=sys.argv[1].split();print(';'.join(a[i][2:].replace('-','_')+'='+a[i+1] for i in range(0,len(a),2)))" "$1"
+}
 for part in "$@"; do
   case "$part" in
     gridworld_env)
@@ -129,7 +135,7 @@ gt_random|PCHID ground truth|--hid-epsilon 1.0}" bash "$0" gridworld_race ;;
       # FetchPush PEHID (+DDPG+HER, joint): fetch_train runs it to the end (time to 0.9 in its
       # summary); fetch_parts times each stage of an iteration (benchmarks/fetch_train_speed.py --stages).
       # FETCH_OPTS: experiment options, e.g. "--num-envs 512 --steps 5120000 ...".
-      opts="${FETCH_OPTS:---num-envs 256 --steps 1280000 --eval-every 10 --updates-per-iteration 200 --batch-size 4096 --test-fraction 0.25}"
+      opts="${FETCH_OPTS:-$FETCH_DEFAULT_OPTS}"
       if [ "$part" = fetch_train ]; then
         lim "${FETCH_LIMIT:-540}" python3 -m experiments.fetch_push --preset paper --methods PEHID --seeds 1 $opts \
           --checkpoint-every 1000 --overwrite true --out /tmp/fetch_push
@@ -137,17 +143,25 @@ gt_random|PCHID ground truth|--hid-epsilon 1.0}" bash "$0" gridworld_race ;;
       else
         # One process: the trainer's stages, compiled side by side, then each timed alone (the
         # four-process variant split queued its timings behind every compile and ran out of time).
-        kv=$(python3 -c "import sys;a=sys.argv[1].split();print(';'.join(a[i][2:].replace('-','_')+'='+a[i+1] for i in range(0,len(a),2)))" "$opts")
+        kv=$(fetch_kv "$opts")
         # FETCH_GPU_LOCK: a flock file that another job on this GPU holds while it runs (flock(1)); the
         # stage timings wait for it, so that job can use the GPU during this one's compile.
         lim "${FETCH_LIMIT:-540}" python3 -m benchmarks.fetch_train_speed --task FetchPush --method PEHID --stages \
           --options "$kv" ${FETCH_GPU_LOCK:+--gpu-lock "$FETCH_GPU_LOCK"} --out "$out/fetch_train_parts.json"
       fi ;;
+    fetch_compile)
+      # The trainer's chunk compiled as one program and apart (training.compiled_apart), one after the
+      # other so that neither shares the host's cores: compile seconds and seconds per chunk of each.
+      kv=$(fetch_kv "${FETCH_OPTS:-$FETCH_DEFAULT_OPTS}")
+      for apart in "" --compile-apart; do
+        lim "${FETCH_LIMIT:-280}" python3 -m benchmarks.fetch_train_speed --task FetchPush --method PEHID --reps 1 \
+          $apart --options "$kv" --out "$out/fetch_compile${apart:+_apart}.json"
+      done ;;
     fetch_check)
       # Issue-4 checks that fit a short call (~5 min on one H100, FETCH_CHECK_LIMIT): the GPU gain
       # of the Fetch-specialised kinematics (on/off at 16k envs), the cost of the exact finger-table
       # contacts (off: MJX's own) and the gain of 10 substeps with 4 line-search iterations (parity
-      # in envs/fetch/README.md), Push and PickAndPlace parity beside the C engine, the offscreen render.
+      # in envs/fetch/README.md), parity of the four tasks (beside the C engine but Reach), the render.
       par "${FETCH_CHECK_LIMIT:-280}" <<'JOBS'
 push16k||benchmarks.fetch_throughput --T 10 --runs FetchPush:16384
 push16k_mjx_kinematics||benchmarks.fetch_throughput --T 10 --runs FetchPush:16384:fast_kinematics=False
@@ -155,10 +169,32 @@ push16k_mjx_contacts||benchmarks.fetch_throughput --T 10 --runs FetchPush:16384:
 push16k_sub10_ls4||benchmarks.fetch_throughput --T 10 --runs FetchPush:16384:substeps=10,ls_iterations=4
 parity_push||benchmarks.fetch_parity --host --tasks FetchPush
 parity_pnp||benchmarks.fetch_parity --host --tasks FetchPickAndPlace
+parity_slide||benchmarks.fetch_parity --host --tasks FetchSlide
+parity_reach||benchmarks.fetch_parity --tasks FetchReach
 JOBS
       MUJOCO_GL=egl lim 40 python3 -m benchmarks.fetch_render_check --out "$out/fetch_frames.png"
       python3 -m benchmarks.merge_results "$out/fetch_check.json" /tmp/par/*.json
       tar czf "$out/fetch_check_logs.tgz" -C /tmp/par . ;;
+    fetch_levers)
+      # The substep / line-search levers on the GPU: throughput at larger batches and each lever
+      # alone, parity of substeps=10 + ls_iterations=4 for the four tasks (MJX beside the C twin on the
+      # same options), the env step's stage split at 16k envs, and the PEHID trainer's stages (the share
+      # of each part of an iteration; FETCH_OPTS as fetch_parts').
+      kv=$(fetch_kv "${FETCH_OPTS:-$FETCH_DEFAULT_OPTS}")
+      par "${FETCH_LEVERS_LIMIT:-480}" <<JOBS
+push32k_sub10_ls4||benchmarks.fetch_throughput --T 10 --runs FetchPush:32768:substeps=10,ls_iterations=4
+push65k_sub10_ls4||benchmarks.fetch_throughput --T 10 --runs FetchPush:65536:substeps=10,ls_iterations=4
+push16k_sub10||benchmarks.fetch_throughput --T 10 --runs FetchPush:16384:substeps=10
+push16k_ls4||benchmarks.fetch_throughput --T 10 --runs FetchPush:16384:ls_iterations=4
+stages16k||benchmarks.fetch_throughput --runs --stages FetchPush:16384
+parity_push_s10||benchmarks.fetch_parity --host --tasks FetchPush --config {'substeps':10,'ls_iterations':4}
+parity_slide_s10||benchmarks.fetch_parity --host --tasks FetchSlide --config {'substeps':10,'ls_iterations':4}
+parity_pnp_s10||benchmarks.fetch_parity --host --tasks FetchPickAndPlace --config {'substeps':10,'ls_iterations':4}
+parity_reach_s10||benchmarks.fetch_parity --tasks FetchReach --config {'substeps':10,'ls_iterations':4}
+train_parts||benchmarks.fetch_train_speed --task FetchPush --method PEHID --stages --options $kv
+JOBS
+      python3 -m benchmarks.merge_results "$out/fetch_levers.json" /tmp/par/*.json
+      tar czf "$out/fetch_levers_logs.tgz" -C /tmp/par . ;;
     fetch_race)
       # FetchPush PEHID runs side by side on the one GPU, one per FETCH_RUNS line "name|options"
       # (each to the end or FETCH_LIMIT): each run's wall-clock is an upper bound on its solo one

@@ -120,6 +120,18 @@ def test_finished_run_extends_and_keeps_last_few(tiny, reference, tmp_path):
     assert_same(resume_job.flat(metrics2), reference[1])
 
 
+def test_compile_apart_resumes_into_the_same_run(tiny, reference, tmp_path):
+    """Chunks compiled apart (training.compiled_apart), saved, resumed apart: the uninterrupted
+    one-program run, bit for bit; a trainer without iteration parts is refused by name."""
+    env, trainer, keys = tiny
+    training.run(shorter(trainer, 3), keys, checkpoint=spec(tmp_path, env), compile_apart=True)
+    runner, metrics = training.run(trainer, keys, checkpoint=spec(tmp_path, env, resume=True), compile_apart=True)
+    assert_same(resume_job.flat(runner), reference[0])
+    assert_same(resume_job.flat(metrics), reference[1])
+    with pytest.raises(ValueError, match="no iteration_parts"):
+        training.run(trainer._replace(iteration_parts=None), keys, compile_apart=True)
+
+
 def test_same_seed_same_config_same_metrics(tiny, reference):
     _, trainer, keys = tiny
     _, metrics = training.run(trainer, keys)

@@ -311,3 +311,19 @@ def test_bad_config_names_the_field(point, bad, field):
 def test_needs_a_box_action_space():
     with pytest.raises(ValueError, match="Box"):
         make_train(envs.make("BitFlip", n_bits=3), ContinuousConfig())
+
+
+@pytest.mark.parametrize("method", ["HER+PEHID joint", "PCHID-3 interaction"])
+def test_compile_apart_trains_as_one_program(point, method):
+    """``run(compile_apart=True)``: the iteration's three parts and the evaluation as separate programs,
+    the iterations called from the host, train as the one-program chunk does (seeds vmapped)."""
+    config = ContinuousConfig(**{**BASE, "num_iterations": 4, "eval_every": 2, "updates_per_iteration": 4},
+                              **METHODS[method][0])
+    trainer = make_train(point, config)
+    assert len(trainer.iteration_parts) == 3
+    keys = jax.random.split(jax.random.key(7), 2)
+    runner_a, a = run(trainer, keys)
+    runner_b, b = run(trainer, keys, compile_apart=True)
+    assert int(runner_a.hid_buffer.size.sum()) > 0
+    chex.assert_trees_all_equal(a, b)  # bit for bit on the CPU: metrics, buffers, parameters
+    chex.assert_trees_all_equal(runner_a, runner_b)

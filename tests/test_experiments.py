@@ -89,7 +89,8 @@ def test_bitflip_run_folder_and_summary_schema(tmp_path):
 
 def test_bitflip_resume_continues_to_the_same_result(tmp_path):
     """An experiment run of N chunks, resumed with a 2N budget, ends as a 2N run from the start:
-    same curves, same summary numbers, each chunk once in metrics.jsonl; config.json beside it."""
+    same curves, same summary numbers, each chunk once in metrics.jsonl; config.json beside it.
+    The resume compiles apart (``--compile-apart``), which changes no number."""
     common = ["--preset", "quick", "--n-bits", "4", "--eval-every", "5", "--methods", "HER,HER+0.10ID",
               "--seeds", "2", "--checkpoint-every", "1"]
     # 16 envs x 7-step episodes x 5 iterations = 560 env steps per chunk: 1 chunk, resumed to 2
@@ -97,7 +98,8 @@ def test_bitflip_resume_continues_to_the_same_result(tmp_path):
     part = bitflip.main(common + ["--frames", "560", "--out", str(tmp_path / "part")])
     assert json.loads((tmp_path / "part" / "config.json").read_text())["frames"] == 560
     assert part["methods"]["HER"]["env_steps"] * 2 == full["methods"]["HER"]["env_steps"]
-    resumed = bitflip.main(["--resume", str(tmp_path / "part"), "--frames", "1120"])
+    resumed = bitflip.main(["--resume", str(tmp_path / "part"), "--frames", "1120", "--compile-apart", "true"])
+    assert json.loads((tmp_path / "part" / "config.json").read_text())["compile_apart"] is True
     for name, r in full["methods"].items():
         for key in ("success_mean", "return_last100_mean", "env_steps"):
             assert resumed["methods"][name][key] == r[key], (name, key)
@@ -139,7 +141,8 @@ def test_bitflip_vmapped_methods_match_separate_runs_and_resume(tmp_path):
     assert e.value.code == 2
     assert (tmp_path / "part" / "config.json").read_text() == config_before
     assert sorted(p.name for p in (tmp_path / "part").glob("config.json*")) == ["config.json"]
-    resumed = bitflip.main(["--resume", str(tmp_path / "part"), "--frames", "1120"])
+    resumed = bitflip.main(["--resume", str(tmp_path / "part"), "--frames", "1120", "--compile-apart", "true"])
+    assert json.loads((tmp_path / "part" / "config.json").read_text())["compile_apart"] is True
     for name, r in full["methods"].items():
         for key in ("success_mean", "return_last100_mean", "env_steps"):
             assert resumed["methods"][name][key] == r[key], (name, key)

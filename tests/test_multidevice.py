@@ -67,6 +67,7 @@ def test_discrete_four_devices_match_one(tmp_path):
     assert r["resume_new_cache_entries"] == 0  # the restored (sharded) runner reuses the compiled chunk
     assert r["restored_buffer_leaves"] == r["buffer_leaves"]
     assert r["distributed_noop"] is False
+    assert "compile_apart needs a one-device mesh, got 4 devices" in r["compile_apart_error"]
     assert r["sweep_buffer_shards"] == [DEVICES]
     assert r["sweep_max_abs_diff_metrics"] < 1e-5 and r["sweep_first_vs_alone"] < 1e-4
 
@@ -168,6 +169,11 @@ def _job(kind: str, out: Path) -> dict:
         result["indivisible_batch_error"] = error_of(dataclasses.replace(config, batch_size=6))
         result["indivisible_capacity_error"] = error_of(dataclasses.replace(config, hid_buffer_size=510))
         result["distributed_noop"] = parallel.initialize_distributed()  # no coordinator set: single process
+        try:
+            training.run(trainer, keys, mesh=mesh4, compile_apart=True)
+            result["compile_apart_error"] = None
+        except ValueError as err:
+            result["compile_apart_error"] = str(err)
 
         # configs vmapped as one program (hid_jax.sweep): the runner gains a configs axis in front
         # of the buffers' sharded axis; still 4 shards, the result of 1 device and of the lone config

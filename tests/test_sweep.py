@@ -2,6 +2,7 @@
 
 import dataclasses
 
+import chex
 import jax
 import numpy as np
 import pytest
@@ -82,3 +83,17 @@ def test_rnd_thresholds_vmapped_equal_separate_runs(bitflip5):
             np.testing.assert_allclose(got["train"][name], alone["train"][name], rtol=2e-4, atol=1e-5, err_msg=name)
     kept = [float(np.sum(c["train"]["accepted_per_k"][..., 1])) for c in per_config]  # k = 2 pairs kept
     assert kept[0] > kept[1] >= 0, kept
+
+
+def test_vmapped_configs_compiled_apart_equal_one_program(bitflip5):
+    """A vmapped group's iteration parts and evaluation (stacked over the configs) compiled apart
+    train as its one-program chunk: the iteration axis lands after seeds and configs."""
+    configs = [DiscreteConfig(**BASE, rl="dqn", hid="pchid", combine="average", her_prob=0.8, hid_weight=w)
+               for w in (0.1, 0.03)]
+    trainer = sweep.vmap_configs(lambda c: make_train(bitflip5, c), configs)
+    keys = jax.random.split(jax.random.key(1), 2)
+    runner_a, a = run(trainer, keys)
+    runner_b, b = run(trainer, keys, compile_apart=True)
+    assert b["train"]["td_loss"].shape == (2, 2, 2, 4)  # seeds, chunks, configs, iterations
+    chex.assert_trees_all_equal(a, b)
+    chex.assert_trees_all_equal(runner_a, runner_b)
