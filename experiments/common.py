@@ -178,7 +178,7 @@ def run_methods(env, method_configs: Mapping[str, Any], seeds: int, seed: int,
     group in ``trained_with`` and carries the group's wall-clock.
 
     ``compile_apart``: each chunk as separately compiled programs (:func:`hid_jax.training.compiled_apart`;
-    one device), the same numbers for a shorter compile.
+    one device), the same numbers (slower on a 2-core CPU; its GPU gain is not measured yet).
     """
     from concurrent.futures import ThreadPoolExecutor
 

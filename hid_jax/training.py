@@ -244,20 +244,17 @@ def compiled_apart(trainer: Trainer, mesh: jax.sharding.Mesh, abstract_runner: A
                          "(build it with training.chunked_trainer)")
     rep = parallel.replicated(mesh)
     placed = lambda tree: jax.tree.map(lambda s: jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=rep), tree)
-    programs = [jax.jit(jax.vmap(part)) for part in trainer.iteration_parts] + [jax.jit(jax.vmap(trainer.evaluate))]
-    inputs, x = [], abstract_runner
-    for part in programs[:-1]:
-        inputs.append(x)
-        x = jax.eval_shape(part, x)
-    inputs.append(abstract_runner)  # the evaluation sees the runner an iteration returns (scan invariant)
-
-    def compile_one(program_and_input):
-        program, abstract = program_and_input
-        with jax.set_mesh(mesh):
-            return program.lower(placed(abstract)).compile()
-
-    with ThreadPoolExecutor(len(programs)) as pool:
-        *parts, evaluate = pool.map(compile_one, zip(programs, inputs))
+    # Traced and lowered one after another (each part's input is the previous one's output), each
+    # once; then the XLA compiles, the long part, all at once.
+    lowered, x = [], abstract_runner
+    with jax.set_mesh(mesh):
+        for part in trainer.iteration_parts:
+            lowered.append(jax.jit(jax.vmap(part)).lower(placed(x)))
+            x = lowered[-1].out_info
+        # the evaluation sees the runner an iteration returns (the scan invariant)
+        lowered.append(jax.jit(jax.vmap(trainer.evaluate)).lower(placed(abstract_runner)))
+    with ThreadPoolExecutor(len(lowered)) as pool:
+        *parts, evaluate = pool.map(lambda program: program.compile(), lowered)
     stack_axis = 1 + trainer.stacked_axes  # where lax.scan puts the iteration axis: after seeds (and configs)
 
     def chunk(runner):
