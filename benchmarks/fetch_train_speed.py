@@ -49,7 +49,7 @@ def parse_groups(text: str):
 def build(task, method_name, exp, overrides):
     method = {**fc.TABLE1_METHODS, **fc.REACH_METHODS}[method_name]
     config = dataclasses.replace(fc.method_config(method, exp), **overrides)
-    env = fc.make_env(task, exp.batching)
+    env = fc.make_env(task, exp.batching, exp.physics)
     return config, fc.family_module(method.family).make_train(env, config)
 
 

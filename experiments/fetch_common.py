@@ -41,6 +41,7 @@ from hid_jax.cli import field, parse_config
 EPISODE_LENGTH = 50  # every Fetch task (gymnasium-robotics' max_episode_steps)
 PAPER_STEPS = 1_250_000  # Table 1's budget: 13 epochs of Plappert et al. (2018)
 BATCHING_CHOICES = ("auto", "vmap", "sequential")
+PHYSICS_FIELDS = ("iterations", "ls_iterations", "substeps")  # FetchConfig solver levers (--physics)
 
 
 # --------------------------------------------------------------------------- methods
@@ -171,6 +172,9 @@ class FetchExperiment(common.PCHIDExperimentConfig):
     hid_sampling: str = field("items", "PCHID's buffers B_1..B_K: 'items' samples their union uniformly, "
                                        "'slots' each B_k equally often (PEHID has one buffer)")
     hid_weight: float = field(1.0, "weight of the HID loss in the joint methods")
+    physics: str = field("", "Fetch physics overrides, comma-separated k=v of FetchConfig's "
+                             f"{', '.join(PHYSICS_FIELDS)} (default: the parity model; "
+                             "envs/fetch/README.md gives each lever's parity)")
     batching: str = field("auto", "how a batch of envs is stepped: vmap, sequential (lax.map; fast to compile "
                                   "on a CPU) or auto (sequential on a CPU backend, vmap elsewhere)")
     compile_cache: str = field("~/.cache/hid-jax/xla", "persistent XLA compilation cache ('' = off): a rerun "
@@ -179,6 +183,10 @@ class FetchExperiment(common.PCHIDExperimentConfig):
     @property
     def iterations(self) -> int:
         return self.steps // (self.num_envs * EPISODE_LENGTH)
+
+    def physics_overrides(self) -> Dict[str, int]:
+        """``--physics`` as FetchConfig keyword arguments (ValueError on a bad item)."""
+        return parse_physics(self.physics)
 
     def validate(self) -> None:
         super().validate()
@@ -198,6 +206,7 @@ class FetchExperiment(common.PCHIDExperimentConfig):
             raise ValueError(f"--replay-transitions must be >= 0, got {self.replay_transitions}")
         if not self.hidden or any(w < 1 for w in self.hidden):
             raise ValueError(f"--hidden must be positive widths, got {self.hidden}")
+        self.physics_overrides()
         if self.batching not in BATCHING_CHOICES:
             raise ValueError(f"--batching must be one of {list(BATCHING_CHOICES)}, got {self.batching!r}")
         per_iteration = self.num_envs * EPISODE_LENGTH
@@ -287,10 +296,30 @@ def sequential_physics(env):
     return out
 
 
-def make_env(task: str, batching: str = "auto"):
+def parse_physics(text: str) -> Dict[str, int]:
+    """``"ls_iterations=4,substeps=10"`` -> ``{"ls_iterations": 4, "substeps": 10}``; '' -> {}."""
+    overrides: Dict[str, int] = {}
+    for item in filter(None, (part.strip() for part in text.split(","))):
+        name, sep, value = item.partition("=")
+        name = name.strip()
+        if not sep or name not in PHYSICS_FIELDS:
+            raise ValueError(f"--physics: {item!r} is not k=v with k one of {list(PHYSICS_FIELDS)}")
+        if name in overrides:
+            raise ValueError(f"--physics: {name} is given twice")
+        try:
+            overrides[name] = int(value)
+        except ValueError:
+            raise ValueError(f"--physics: {name} must be an integer, got {value.strip()!r}") from None
+        if overrides[name] < 1:
+            raise ValueError(f"--physics: {name} must be >= 1, got {overrides[name]}")
+    return overrides
+
+
+def make_env(task: str, batching: str = "auto", physics: str = ""):
+    """The Fetch env of ``task`` with ``--physics`` overrides, stepped as ``batching`` says."""
     import envs
 
-    env = envs.make(task)
+    env = envs.make(task, **parse_physics(physics))
     assert env.spec.episode_length == EPISODE_LENGTH, env.spec
     if batching == "sequential" or (batching == "auto" and jax.default_backend() == "cpu"):
         env = sequential_physics(env)
@@ -382,7 +411,7 @@ def main(task: str, experiment: str, methods: Mapping[str, Method], figure_keys:
     run_dir = runs.prepare_run_dir(exp.out, exp.overwrite, resume=bool(exp.resume))
     runs.save_config(run_dir, exp, resume=bool(exp.resume))
     names = select(exp, methods, figure_keys)
-    env = make_env(task, exp.batching)
+    env = make_env(task, exp.batching, exp.physics)
     configs = {n: method_config(methods[n], exp) for n in names}
     runs.say(f"{experiment}: {', '.join(names)}; {exp.seeds} seeds x {_k(exp.steps)} env steps "
              f"({exp.iterations} iterations of {exp.num_envs} episodes) on {runs.device_description()}", flush=True)

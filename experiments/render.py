@@ -203,7 +203,7 @@ def restore(run: Run, method: Optional[str] = None, seed_index: int = 0) -> Rest
     method = choose(run, method, seed_index)
     exp = run.options
     spec_method = run.script.methods[method]
-    env = fc.make_env(run.script.task, exp.batching)
+    env = fc.make_env(run.script.task, exp.batching, exp.physics)
     try:
         config = fc.method_config(spec_method, exp)
     except ValueError as err:

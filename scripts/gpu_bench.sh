@@ -44,7 +44,13 @@ par() {
 # (FETCH_OPTS overrides it), and the same options as the "k=v;..." of benchmarks.fetch_train_speed.
 FETCH_DEFAULT_OPTS="--num-envs 256 --steps 1280000 --eval-every 10 --updates-per-iteration 200 --batch-size 4096 --test-fraction 0.25"
 fetch_kv() {
-  python3 -c "import sys;a=sys.argv[1].split();print(';'.join(a[i][2:].replace('-','_')+'='+a[i+1] for i in range(0,len(a),2)))" "$1"
+  python3 -c "
+import ast, sys
+def lit(v):  # a value that is no Python literal (e.g. --physics ls_iterations=4) goes quoted
+    try: ast.literal_eval(v); return v
+    except (ValueError, SyntaxError): return repr(v)
+a = sys.argv[1].split()
+print(';'.join(a[i][2:].replace('-', '_') + '=' + lit(a[i + 1]) for i in range(0, len(a), 2)))" "$1"
 }
 for part in "$@"; do
   case "$part" in
@@ -195,6 +201,22 @@ train_parts||benchmarks.fetch_train_speed --task FetchPush --method PEHID --stag
 JOBS
       python3 -m benchmarks.merge_results "$out/fetch_levers.json" /tmp/par/*.json
       tar czf "$out/fetch_levers_logs.tgz" -C /tmp/par . ;;
+    fetch_ls4)
+      # The line-search lever alone (ls_iterations=4, parity-neutral on the C twin): MJX parity of the
+      # four tasks beside the C twin on the same option, env steps/s at 256 envs (the PEHID layout's
+      # batch) with and without it, and a whole PEHID chunk compiled apart with and without it.
+      kv=$(fetch_kv "${FETCH_OPTS:-$FETCH_DEFAULT_OPTS}")
+      par "${FETCH_LS4_LIMIT:-450}" <<JOBS
+push256||benchmarks.fetch_throughput --T 10 --runs FetchPush:256 FetchPush:256:ls_iterations=4
+parity_push_ls4||benchmarks.fetch_parity --host --tasks FetchPush --config {'ls_iterations':4}
+parity_slide_ls4||benchmarks.fetch_parity --host --tasks FetchSlide --config {'ls_iterations':4}
+parity_pnp_ls4||benchmarks.fetch_parity --host --tasks FetchPickAndPlace --config {'ls_iterations':4}
+parity_reach_ls4||benchmarks.fetch_parity --tasks FetchReach --config {'ls_iterations':4}
+train_default||benchmarks.fetch_train_speed --task FetchPush --method PEHID --compile-apart --reps 1 --options $kv
+train_ls4||benchmarks.fetch_train_speed --task FetchPush --method PEHID --compile-apart --reps 1 --options $kv;physics='ls_iterations=4'
+JOBS
+      python3 -m benchmarks.merge_results "$out/fetch_ls4.json" /tmp/par/*.json
+      tar czf "$out/fetch_ls4_logs.tgz" -C /tmp/par . ;;
     fetch_race)
       # FetchPush PEHID runs side by side on the one GPU, one per FETCH_RUNS line "name|options"
       # (each to the end or FETCH_LIMIT): each run's wall-clock is an upper bound on its solo one

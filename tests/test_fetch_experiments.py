@@ -42,6 +42,9 @@ def test_help_lists_every_option_and_the_backend_default(script, capsys):
     (["--seeds", "x"], "--seeds"),
     (["--hid-weight", "-1"], "--hid-weight"),
     (["--hid-sampling", "k"], "--hid-sampling"),
+    (["--physics", "timestep=0.01"], "--physics"),   # not a solver lever
+    (["--physics", "substeps=ten"], "--physics"),
+    (["--physics", "ls_iterations=0"], "--physics"),
 ])
 def test_bad_values_exit_2_naming_the_option(argv, word, capsys, tmp_path):
     with pytest.raises(SystemExit) as e:
@@ -55,6 +58,16 @@ def test_cli_exit_code_from_the_shell():
     proc = subprocess.run([sys.executable, "-m", "experiments.fetch_push", "--steps", "1234"], capture_output=True,
                           text=True, timeout=120, env={**os.environ, "JAX_PLATFORMS": "cpu"})
     assert proc.returncode == 2 and "--steps" in proc.stderr
+
+
+def test_physics_overrides_reach_the_env():
+    assert fc.parse_physics("") == {}
+    assert fc.parse_physics(" ls_iterations=4 , substeps=10") == {"ls_iterations": 4, "substeps": 10}
+    with pytest.raises(ValueError, match="twice"):
+        fc.parse_physics("substeps=10,substeps=20")
+    env = fc.make_env("FetchPush", "vmap", "ls_iterations=4,iterations=6")
+    assert (env.config.ls_iterations, env.config.iterations) == (4, 6)
+    assert (env.mj_model.opt.ls_iterations, env.mj_model.opt.iterations) == (4, 6)
 
 
 def test_default_preset_follows_the_backend():
