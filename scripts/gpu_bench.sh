@@ -27,10 +27,11 @@ lim() {
   timeout -k 20 "$s" "$@" 2>&1 | grep --line-buffered -v -i warning | tee -a "$out/bench.log" | tail -60
 }
 # Parallel jobs: each "name|env-assignments|module args" line runs at once (the XLA compiles
-# overlap on the CPU cores); GPU timings are serialised through benchmarks.gpu_lock.
+# overlap on the CPU cores); GPU timings are serialised through benchmarks.gpu_lock.  PAR_JOBS (an
+# extended regex of job names, e.g. "push256|parity_push_ls4") runs only those of a part.
 par() {
   local limit=$1 dir=/tmp/par jobs; shift; rm -rf "$dir"; mkdir -p "$dir"
-  jobs=$(cat); export GPU_LOCK_WAIT_FOR=$(grep -c . <<< "$jobs")  # timings wait for every compile
+  jobs=$(grep -E "^(${PAR_JOBS:-[^|]*})[|]"); export GPU_LOCK_WAIT_FOR=$(grep -c . <<< "$jobs")  # timings wait for every compile
   while IFS='|' read -r name vars cmd; do
     [ -z "$name" ] && continue
     ( env $vars XLA_PYTHON_CLIENT_PREALLOCATE=false timeout -k 20 "$limit" python3 -m $cmd --gpu-lock "$dir/gpu.lock" \
@@ -140,12 +141,14 @@ gt_random|PCHID ground truth|--hid-epsilon 1.0}" bash "$0" gridworld_race ;;
     fetch_train|fetch_parts)
       # FetchPush PEHID (+DDPG+HER, joint): fetch_train runs it to the end (time to 0.9 in its
       # summary); fetch_parts times each stage of an iteration (benchmarks/fetch_train_speed.py --stages).
-      # FETCH_OPTS: experiment options, e.g. "--num-envs 512 --steps 5120000 ...".
+      # FETCH_OPTS: experiment options, e.g. "--num-envs 512 --steps 5120000 ..."; fetch_train also takes
+      # FETCH_TASK (push, slide, pick_and_place, reach), FETCH_METHODS and FETCH_SEEDS (a Table 1 cell).
       opts="${FETCH_OPTS:-$FETCH_DEFAULT_OPTS}"
       if [ "$part" = fetch_train ]; then
-        lim "${FETCH_LIMIT:-540}" python3 -m experiments.fetch_push --preset paper --methods PEHID --seeds 1 $opts \
-          --checkpoint-every 1000 --overwrite true --out /tmp/fetch_push
-        tar czf "$out/fetch_push.tgz" --exclude=checkpoints -C /tmp fetch_push
+        task="fetch_${FETCH_TASK:-push}"
+        lim "${FETCH_LIMIT:-540}" python3 -m "experiments.$task" --preset paper --methods "${FETCH_METHODS:-PEHID}" \
+          --seeds "${FETCH_SEEDS:-1}" $opts --checkpoint-every 1000 --overwrite true --out "/tmp/$task"
+        tar czf "$out/$task.tgz" --exclude=checkpoints -C /tmp "$task"
       else
         # One process: the trainer's stages, compiled side by side, then each timed alone (the
         # four-process variant split queued its timings behind every compile and ran out of time).
@@ -207,7 +210,7 @@ JOBS
       # batch) with and without it, and a whole PEHID chunk compiled apart with and without it.
       kv=$(fetch_kv "${FETCH_OPTS:-$FETCH_DEFAULT_OPTS}")
       par "${FETCH_LS4_LIMIT:-450}" <<JOBS
-push256||benchmarks.fetch_throughput --T 10 --runs FetchPush:256 FetchPush:256:ls_iterations=4
+push256||benchmarks.fetch_throughput --T 10 --runs FetchPush:256 FetchPush:256:ls_iterations=4 FetchPush:1024
 parity_push_ls4||benchmarks.fetch_parity --host --tasks FetchPush --config {'ls_iterations':4}
 parity_slide_ls4||benchmarks.fetch_parity --host --tasks FetchSlide --config {'ls_iterations':4}
 parity_pnp_ls4||benchmarks.fetch_parity --host --tasks FetchPickAndPlace --config {'ls_iterations':4}
