@@ -18,6 +18,7 @@ envs/fetch/README.md).
 
     python -m benchmarks.fetch_parity --out results.json [--tasks FetchPush ...]
     python -m benchmarks.fetch_parity --host-only --config "{'substeps': 10}" --out host10.json
+    python -m benchmarks.fetch_parity --host --sequential --tasks FetchSlide --out slide.json  # on a CPU
 """
 
 from __future__ import annotations
@@ -55,8 +56,9 @@ def episodes(task, f, n_scripted=None):
     return np.concatenate(xy), np.concatenate(goal), np.concatenate(kind).astype(np.int32)
 
 
-def run_mjx(env, task, xy, goal, kind, rand_actions, lock=None):
-    """All episodes as one vmapped batch; ``run_s`` is its first call after the compile (no warm-up)."""
+def run_mjx(env, task, xy, goal, kind, rand_actions, lock=None, sequential=False):
+    """All episodes as one vmapped batch (``sequential``: one after another, ``lax.map``);
+    ``run_s`` is its first call after the compile (no warm-up)."""
     ctrl = scripted.CONTROLLERS[task]
     n_rand = len(rand_actions)
     acts = np.zeros((len(kind), STEPS, 4), np.float32)
@@ -78,7 +80,10 @@ def run_mjx(env, task, xy, goal, kind, rand_actions, lock=None):
         return obs, s.info["is_success"], s.info["physics_error"]
 
     args = [jnp.asarray(a) for a in (xy.astype(np.float32), goal.astype(np.float32), kind, acts)]
-    fn, compile_s = compiled(jax.vmap(episode), *args)
+    # jaxlib's batched CPU Cholesky deadlocked on the Slide batch (envs/fetch/README.md); unbatched
+    # episodes one after another give the same values without it.
+    batch = (lambda *a: jax.lax.map(lambda x: episode(*x), a)) if sequential else jax.vmap(episode)
+    fn, compile_s = compiled(batch, *args)
     run_s, (obs, succ, err) = timed_calls(fn, args, 1, lock, warmup=0)
     return np.asarray(obs), np.asarray(succ), np.asarray(err), compile_s, run_s
 
@@ -146,10 +151,14 @@ def main():
     p.add_argument("--config", default="{}", help="env config overrides as a Python dict literal")
     p.add_argument("--out", default="fetch_parity.json")
     p.add_argument("--gpu-lock", default="", help="flock file serialising GPU runs of parallel processes")
+    p.add_argument("--sequential", action="store_true",
+                   help="MJX episodes one after another (lax.map), not vmapped: for a CPU, whose batched "
+                        "Cholesky deadlocked on the Slide batch")
     args = p.parse_args()
     overrides = eval(args.config)  # noqa: S307 - a CLI literal
     results = {"device": str(jax.devices()[0].device_kind), "backend": jax.default_backend(),
                "jax": jax.__version__, "date": time.strftime("%Y-%m-%d"), "config": overrides,
+               "sequential": args.sequential,
                "reference": json.loads((FIXTURES / "reference.json").read_text()).get("mujoco"),
                "tasks": {}}
     for task in args.tasks:
@@ -167,7 +176,7 @@ def main():
             Path(args.out).write_text(json.dumps(results, indent=1))
             continue
         env = envs.make(task, **overrides)
-        obs, succ, err, cs, rs = run_mjx(env, task, xy, goal, kind, f["rand_actions"], args.gpu_lock)
+        obs, succ, err, cs, rs = run_mjx(env, task, xy, goal, kind, f["rand_actions"], args.gpu_lock, args.sequential)
         r = {"mjx": compare(task, f, obs, succ, kind), "compile_s": round(cs, 1), "run_s": round(rs, 2),
              "batch": int(len(kind)), "physics_errors": int(err.sum())}
         if args.host:

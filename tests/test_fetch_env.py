@@ -335,3 +335,30 @@ def test_parity_benchmark_host_only_replays_the_reference(tmp_path):
     assert base["scripted_success"] == base["scripted_success_ref"] == 1.0
     assert base["scripted_episodes"] == 3
     assert base["rand_grip_max_err_mm_worst"] < coarse["rand_grip_max_err_mm_worst"] < 8.0
+
+
+def test_parity_benchmark_sequential_equals_vmapped(tmp_path):
+    """``benchmarks.fetch_parity --sequential`` (episodes one after another, the CPU route
+    around jaxlib's batched-Cholesky deadlock on Slide) scores MJX as the vmapped batch does."""
+    import json
+    import sys
+
+    from benchmarks import fetch_parity
+
+    def run(*flags):
+        out = tmp_path / f"parity{len(flags)}.json"
+        old, sys.argv = sys.argv, ["fetch_parity", "--tasks", "FetchReach", "--scripted", "2", *flags,
+                                   "--out", str(out)]
+        try:
+            fetch_parity.main()
+        finally:
+            sys.argv = old
+        return json.loads(out.read_text())
+
+    batched, sequential = run(), run("--sequential")
+    assert (batched["sequential"], sequential["sequential"]) == (False, True)
+    a, b = batched["tasks"]["FetchReach"]["mjx"], sequential["tasks"]["FetchReach"]["mjx"]
+    assert a["scripted_episodes"] == b["scripted_episodes"] == 2
+    assert a["scripted_success"] == b["scripted_success"] == 1.0
+    np.testing.assert_allclose(b["rand_grip_max_err_mm"], a["rand_grip_max_err_mm"], atol=2e-3)  # mm, rounded to 1e-3
+    assert a["rand_grip_max_err_mm_worst"] < 3.0
