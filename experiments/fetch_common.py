@@ -184,10 +184,6 @@ class FetchExperiment(common.PCHIDExperimentConfig):
     def iterations(self) -> int:
         return self.steps // (self.num_envs * EPISODE_LENGTH)
 
-    def physics_overrides(self) -> Dict[str, int]:
-        """``--physics`` as FetchConfig keyword arguments (ValueError on a bad item)."""
-        return parse_physics(self.physics)
-
     def validate(self) -> None:
         super().validate()
         for name in ("steps", "num_envs", "eval_every", "updates_per_iteration", "target_update_every", "batch_size",
@@ -206,7 +202,7 @@ class FetchExperiment(common.PCHIDExperimentConfig):
             raise ValueError(f"--replay-transitions must be >= 0, got {self.replay_transitions}")
         if not self.hidden or any(w < 1 for w in self.hidden):
             raise ValueError(f"--hidden must be positive widths, got {self.hidden}")
-        self.physics_overrides()
+        parse_physics(self.physics)
         if self.batching not in BATCHING_CHOICES:
             raise ValueError(f"--batching must be one of {list(BATCHING_CHOICES)}, got {self.batching!r}")
         per_iteration = self.num_envs * EPISODE_LENGTH
@@ -297,7 +293,10 @@ def sequential_physics(env):
 
 
 def parse_physics(text: str) -> Dict[str, int]:
-    """``"ls_iterations=4,substeps=10"`` -> ``{"ls_iterations": 4, "substeps": 10}``; '' -> {}."""
+    """``"ls_iterations=4,substeps=10"`` -> ``{"ls_iterations": 4, "substeps": 10}``; '' -> {}.
+    ValueError on a bad item or on values FetchConfig rejects (its own checks, before any compile)."""
+    from envs.fetch.env import FetchConfig
+
     overrides: Dict[str, int] = {}
     for item in filter(None, (part.strip() for part in text.split(","))):
         name, sep, value = item.partition("=")
@@ -310,8 +309,10 @@ def parse_physics(text: str) -> Dict[str, int]:
             overrides[name] = int(value)
         except ValueError:
             raise ValueError(f"--physics: {name} must be an integer, got {value.strip()!r}") from None
-        if overrides[name] < 1:
-            raise ValueError(f"--physics: {name} must be >= 1, got {overrides[name]}")
+    try:
+        FetchConfig(**overrides).validate()
+    except ValueError as err:
+        raise ValueError(f"--physics: {err}") from None
     return overrides
 
 

@@ -45,6 +45,7 @@ def test_help_lists_every_option_and_the_backend_default(script, capsys):
     (["--physics", "timestep=0.01"], "--physics"),   # not a solver lever
     (["--physics", "substeps=ten"], "--physics"),
     (["--physics", "ls_iterations=0"], "--physics"),
+    (["--physics", "substeps=500"], "--physics"),    # FetchConfig's own cap (200)
 ])
 def test_bad_values_exit_2_naming_the_option(argv, word, capsys, tmp_path):
     with pytest.raises(SystemExit) as e:
