@@ -81,7 +81,10 @@ def run_mjx(env, task, xy, goal, kind, rand_actions, lock=None, sequential=False
 
     args = [jnp.asarray(a) for a in (xy.astype(np.float32), goal.astype(np.float32), kind, acts)]
     # jaxlib's batched CPU Cholesky deadlocked on the Slide batch (envs/fetch/README.md); unbatched
-    # episodes one after another give the same values without it.
+    # episodes one after another avoid it.  Whole episodes are mapped, not each physics call as
+    # fetch_common.sequential_physics does, so that each one (its controller too) computes exactly
+    # what a lone unbatched episode does: Slide is chaotic enough that a vmapped controller's
+    # rounding moves its scripted success by a point.
     batch = (lambda *a: jax.lax.map(lambda x: episode(*x), a)) if sequential else jax.vmap(episode)
     fn, compile_s = compiled(batch, *args)
     run_s, (obs, succ, err) = timed_calls(fn, args, 1, lock, warmup=0)
