@@ -41,9 +41,14 @@ par() {
   unset GPU_LOCK_WAIT_FOR
   for f in "$dir"/*.log; do echo "--- $f"; grep -v -i -E "warning|warp" "$f" | tail -8; done
 }
-# The FetchPush PEHID layout of the fetch_train / fetch_parts / fetch_levers / fetch_compile parts
-# (FETCH_OPTS overrides it), and the same options as the "k=v;..." of benchmarks.fetch_train_speed.
+# The FetchPush PEHID layout of the fetch_parts / fetch_levers / fetch_compile / fetch_ls4 timings
+# (FETCH_OPTS overrides it; kept so their figures stay comparable), and the same options as the
+# "k=v;..." of benchmarks.fetch_train_speed.
 FETCH_DEFAULT_OPTS="--num-envs 256 --steps 1280000 --eval-every 10 --updates-per-iteration 200 --batch-size 4096 --test-fraction 0.25"
+# fetch_train's default: the wall-clock layout, 1,024 envs x 800 gradient steps per iteration (the
+# same gradient steps per env step; PEHID FetchPush 0.9 in 312 s on one H100, experiments/README.md)
+# at Table 1's budget (1.28M, the first multiple of an iteration's 51.2k env steps above 1.25M).
+FETCH_TRAIN_OPTS="--num-envs 1024 --steps 1280000 --eval-every 5 --updates-per-iteration 800 --batch-size 4096 --test-fraction 0.25 --compile-apart true"
 fetch_kv() {
   python3 -c "
 import ast, sys
@@ -145,6 +150,7 @@ gt_random|PCHID ground truth|--hid-epsilon 1.0}" bash "$0" gridworld_race ;;
       # FETCH_TASK (push, slide, pick_and_place, reach), FETCH_METHODS and FETCH_SEEDS (a Table 1 cell).
       opts="${FETCH_OPTS:-$FETCH_DEFAULT_OPTS}"
       if [ "$part" = fetch_train ]; then
+        opts="${FETCH_OPTS:-$FETCH_TRAIN_OPTS}"
         task="fetch_${FETCH_TASK:-push}"
         lim "${FETCH_LIMIT:-540}" python3 -m "experiments.$task" --preset paper --methods "${FETCH_METHODS:-PEHID}" \
           --seeds "${FETCH_SEEDS:-1}" $opts --checkpoint-every 1000 --overwrite true --out "/tmp/$task"
