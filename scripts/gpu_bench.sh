@@ -175,12 +175,13 @@ gt_random|PCHID ground truth|--hid-epsilon 1.0}" bash "$0" gridworld_race ;;
     fetch_check)
       # Issue-4 checks that fit a short call (~5 min on one H100, FETCH_CHECK_LIMIT): the GPU gain
       # of the Fetch-specialised kinematics (on/off at 16k envs), the cost of the exact finger-table
-      # contacts (off: MJX's own) and the gain of 10 substeps with 4 line-search iterations (parity
-      # in envs/fetch/README.md), parity of the four tasks (beside the C engine but Reach), the render.
+      # and block contacts (off: MJX's own) and the gain of 10 substeps with 4 line-search iterations
+      # (parity in envs/fetch/README.md), parity of the four tasks (beside the C engine but Reach), the render.
       par "${FETCH_CHECK_LIMIT:-280}" <<'JOBS'
-push16k||benchmarks.fetch_throughput --T 10 --runs FetchPush:16384
+push16k||benchmarks.fetch_throughput --T 10 --runs FetchPush:16384 FetchPush:256
 push16k_mjx_kinematics||benchmarks.fetch_throughput --T 10 --runs FetchPush:16384:fast_kinematics=False
 push16k_mjx_contacts||benchmarks.fetch_throughput --T 10 --runs FetchPush:16384:exact_finger_table=False
+push16k_mjx_object_contacts||benchmarks.fetch_throughput --T 10 --runs FetchPush:16384:exact_object_contacts=False FetchPush:256:exact_object_contacts=False
 push16k_sub10_ls4||benchmarks.fetch_throughput --T 10 --runs FetchPush:16384:substeps=10,ls_iterations=4
 parity_push||benchmarks.fetch_parity --host --tasks FetchPush
 parity_pnp||benchmarks.fetch_parity --host --tasks FetchPickAndPlace

@@ -291,6 +291,150 @@ def test_exact_finger_table_contacts_reject_bad_geoms():
         contacts.make_finger_table_contacts(m, ["robot0:r_gripper_finger_link"], "floor0")
 
 
+def _finger_block_states(episodes):
+    """Geom poses and MuJoCo C's finger-block contacts at every env step of FetchPush scripted
+    episodes where a finger touches the block (within the pairs' margin)."""
+    import mujoco
+
+    from envs.fetch import model as fm
+    f = fixture("FetchPush")
+    host = HostFetch("FetchPush")
+    m, d = host.m, host.d
+    gid = lambda n: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, n)
+    obj, fingers = gid(fm.OBJECT_GEOM), [gid(n) for n in fm.FINGER_GEOMS]
+    out = []
+    for e in episodes:
+        o = host.reset_to(f["scr_object_xy"][e], f["scr_goal"][e])
+        for t in range(50):
+            o = host.step(scripted.push(np, o, f["scr_goal"][e], t))
+            mujoco.mj_forward(m, d)
+            per_finger = [[(c.pos.copy(), float(c.dist), c.frame[:3].copy()) for c in d.contact[:d.ncon]
+                           if (int(c.geom1), int(c.geom2)) == (g, obj)] for g in fingers]
+            if any(per_finger):
+                out.append((d.geom_xpos[fingers].copy(), d.geom_xmat[fingers].reshape(2, 3, 3).copy(),
+                            d.geom_xpos[obj].copy(), d.geom_xmat[obj].reshape(3, 3).copy(), per_finger))
+    return m, fingers, obj, out
+
+
+def test_box_box_gives_mujoco_c_finger_block_contacts():
+    """``contacts.box_box`` on the geom poses of every finger-block contact state of 10 scripted
+    FetchPush episodes: MuJoCo C's contact count (where C has <= 4), points to 20 um, distances
+    to 2 um and its normal, where MJX's own collider drops contacts inside the 1 mm margin and
+    repeats points."""
+    from envs.fetch import contacts
+
+    m, fingers, obj, states = _finger_block_states(range(10))
+    assert len(states) > 50
+    (pair,) = [i for i in range(m.npair) if (m.pair_geom1[i], m.pair_geom2[i]) == (fingers[0], obj)]
+    margin = float(m.pair_margin[pair])
+    assert margin == pytest.approx(1e-3)
+    run = jax.jit(jax.vmap(lambda pa, ra, pb, rb: contacts.box_box(
+        pa, ra, jnp.asarray(m.geom_size[fingers[0]], jnp.float32), pb, rb,
+        jnp.asarray(m.geom_size[obj], jnp.float32), margin)))
+    stack = lambda i: jnp.asarray(np.stack([s[i] for s in states]), jnp.float32)
+    checked = in_margin = 0
+    for k in (0, 1):
+        dist, pos, normal = (np.asarray(x) for x in run(stack(0)[:, k], stack(1)[:, k], stack(2), stack(3)))
+        for i, s in enumerate(states):
+            c = s[4][k]
+            ours = dist[i] <= margin
+            assert ours.sum() == min(len(c), 4), (i, k, len(c), ours.sum())
+            if not c or len(c) > 4:
+                continue
+            for p, dd, n in c:
+                j = np.argmin(np.linalg.norm(pos[i][ours] - p, axis=-1))
+                np.testing.assert_allclose(pos[i][ours][j], p, atol=2e-5)
+                assert abs(dist[i][ours][j] - dd) < 2e-6
+                np.testing.assert_allclose(normal[i], n, atol=1e-4)
+                in_margin += dd > 0
+            checked += 1
+    assert checked > 60 and in_margin > 5  # contacts C keeps within the margin are among them
+
+
+def test_box_box_hand_built_cases():
+    """Known answers: two face-to-face boxes 0.5 mm apart (within a 1 mm margin) touch at the four
+    corners of their overlap; 2 mm apart nothing; two crossed edges touch once, midway."""
+    from envs.fetch import contacts
+
+    eye, h = jnp.eye(3), jnp.full(3, 0.5)
+    bb = jax.jit(contacts.box_box, static_argnames="ncon")
+    dist, pos, n = bb(jnp.zeros(3), eye, h, jnp.array([1.0005, 0.5, 0.0]), eye, h, 1e-3)
+    np.testing.assert_allclose(dist, np.full(4, 5e-4), atol=1e-6)
+    np.testing.assert_allclose(n, [1, 0, 0], atol=1e-6)
+    np.testing.assert_allclose(sorted(map(tuple, np.round(np.asarray(pos), 5))),
+                               [(0.50025, 0.0, -0.5), (0.50025, 0.0, 0.5), (0.50025, 0.5, -0.5), (0.50025, 0.5, 0.5)],
+                               atol=1e-5)
+    dist, _, _ = bb(jnp.zeros(3), eye, h, jnp.array([1.002, 0.5, 0.0]), eye, h, 1e-3)
+    assert (np.asarray(dist) == contacts.INACTIVE).all()
+    c, s = np.cos(np.pi / 4), np.sin(np.pi / 4)
+    ry = jnp.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])  # A: its top edge runs along y at z = sqrt(0.5)
+    rx = jnp.array([[1, 0, 0], [0, c, -s], [0, s, c]])  # B: its bottom edge runs along x
+    top = np.sqrt(0.5)
+    dist, pos, n = bb(jnp.zeros(3), ry, h, jnp.array([0.0, 0.0, 2 * top - 2e-4]), rx, h, 1e-3)
+    np.testing.assert_allclose(dist, [-2e-4, 1, 1, 1], atol=2e-6)
+    np.testing.assert_allclose(pos[0], [0, 0, top - 1e-4], atol=2e-6)
+    np.testing.assert_allclose(n, [0, 0, 1], atol=1e-5)
+
+
+def test_exact_object_contacts_follow_mujoco_c():
+    """The env's contact rewrite at a state of Push scripted episode 0 (step 10: a finger pressing
+    the block, which tilts into the table): every contact of the block is MuJoCo C's, and the
+    constrained accelerations follow C's, where MJX's own box-box contacts (one table-block
+    point repeated, points on the reference face) give accelerations ~1.1x off."""
+    import mujoco
+    from mujoco import mjx
+
+    from envs.fetch import contacts, kinematics, model as fm
+
+    f = fixture("FetchPush")
+    host = HostFetch("FetchPush")
+    m, d = host.m, host.d
+    o = host.reset_to(f["scr_object_xy"][0], f["scr_goal"][0])
+    for t in range(11):
+        o = host.step(scripted.push(np, o, f["scr_goal"][0], t))
+    mujoco.mj_forward(m, d)
+    name = lambda g: mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, int(g))
+    block = lambda g1, g2: "object0" in (name(g1), name(g2))
+    c_contacts = sorted((name(c.geom1), name(c.geom2), *np.round(c.pos, 4), round(float(c.dist), 4))
+                        for c in d.contact[:d.ncon] if block(c.geom1, c.geom2))
+    assert {c[0] for c in c_contacts} == {"robot0:l_gripper_finger_link", "table0"}
+    mx = mjx.put_model(m)
+    env = envs.make("FetchPush")
+    table_only = contacts.make_finger_table_contacts(m, fm.FINGER_GEOMS, fm.TABLE_BODY)
+
+    def forward(after_collision):
+        fwd = kinematics.make_fwd_position(mx, lambda x: mjx.kinematics(mx, x), after_collision)
+
+        def run(x):
+            x = mjx.fwd_acceleration(mx, mjx.fwd_actuation(mx, mjx.fwd_velocity(mx, fwd(x))))
+            return mjx.solve(mx, x)
+        with jax.default_matmul_precision("highest"):
+            return jax.jit(run)(mjx.put_data(m, d))
+
+    fixed, plain = forward(env._contact_fix), forward(table_only)
+    con = fixed._impl.contact
+    geoms, dist, pos = (np.asarray(x) for x in (con.geom, con.dist, con.pos))
+    ours = sorted((name(g1), name(g2), *np.round(p, 4), round(float(dd), 4))
+                  for (g1, g2), dd, p in zip(geoms, dist, pos) if block(g1, g2) and dd <= 1e-3)
+    assert [o[:2] for o in ours] == [c[:2] for c in c_contacts]
+    np.testing.assert_allclose([o[2:] for o in ours], [c[2:] for c in c_contacts], atol=2e-4)
+    err = lambda x: np.abs(np.asarray(x.qacc) - d.qacc).max() / np.abs(d.qacc).max()
+    assert err(fixed) < 0.02 < 0.5 < err(plain), (err(fixed), err(plain))
+
+
+def test_box_pair_contacts_reject_bad_pairs():
+    from envs.fetch import contacts
+
+    m = HostFetch("FetchPush").m
+    with pytest.raises(ValueError, match="not a box geom"):
+        contacts.make_box_pair_contacts(m, [("floor0", "object0")])
+    with pytest.raises(ValueError, match="expected 4 consecutive"):  # no such pair in the model
+        contacts.make_box_pair_contacts(m, [("robot0:r_gripper_finger_link", "robot0:l_gripper_finger_link")])
+    m = HostFetch("FetchSlide").m
+    with pytest.raises(ValueError, match="not a box geom"):  # the puck: a cylinder (a prism collides)
+        contacts.make_box_pair_contacts(m, [("robot0:r_gripper_finger_link", "object0")])
+
+
 # ------------------------------------------------------------------ FetchPickAndPlace
 def test_pick_and_place_scripted_grasp_matches_reference():
     env, step, host = setup("FetchPickAndPlace")

@@ -1,4 +1,6 @@
-"""Finger-table contacts computed as MuJoCo C finds them (the table's top face against the finger's corners).
+"""Contacts of the Fetch models' box pairs computed as MuJoCo C finds them, after MJX's collision stage.
+
+Finger-table: the table's top face against the finger's corners.
 
 Why: MJX 3.17's box-box collider misplaces the contacts of a thin finger box lying on the
 table box (2026-12-21, FetchPush random episode 6, one state: C finds 3 + 4 corner
@@ -18,11 +20,26 @@ as MuJoCo C's box-box collider gives them for a box resting on a face. It models
 face only: a corner past the table's edges stays inactive, so a finger beside the table
 (below its top) or across an edge touches nothing here, where C would find side or edge
 contacts.
+
+:func:`make_box_pair_contacts` does the same for the block's box pairs of Push and
+PickAndPlace (finger-block, table-block) with a box-box collider written here (:func:`box_box`) that follows MuJoCo C's
+rules: separating axes over the 6 face and 9 edge-cross directions (an edge axis wins only
+when clearly deeper than every face axis, and not when nearly parallel to the best one), one
+contact at the midpoint of the closest edge points for an edge axis, else the incident face
+clipped by the reference face with every vertex within the margin a contact (up to the 4
+slots MJX allots; C keeps all). Why: MJX keeps only penetrating clipped points (C also
+the ones within the pair's 1 mm margin, so C's fingers push before they touch) and repeats a
+point to fill its four slots (each copy a constraint row: a stiffer contact), and it puts the
+points on the reference face where C puts them midway between the surfaces. At 446 states
+of 40 scripted FetchPush episodes with finger-block contacts, this collider gives C's contact
+count for all 892 finger-block pairs, and C's points to float32 rounding but in the 4 states
+where C has 5 (one point then differs). The finger-table rewrite above predates it; box_box
+could replace it (not tried).
 """
 
 from __future__ import annotations
 
-from typing import Callable, Sequence
+from typing import Callable, Sequence, Tuple
 
 import jax
 import jax.numpy as jnp
@@ -95,6 +112,138 @@ def make_finger_table_contacts(m: mujoco.MjModel, fingers: Sequence[str],
             dist = jax.lax.dynamic_update_slice(dist, dd, (first,))
             pos = jax.lax.dynamic_update_slice(pos, world - 0.5 * depth[:, None] * up, (first, 0))
             frame = jax.lax.dynamic_update_slice(frame, jnp.broadcast_to(normal_frame, (4, 3, 3)), (first, 0, 0))
+        return d.tree_replace({"_impl.contact.dist": dist, "_impl.contact.pos": pos,
+                               "_impl.contact.frame": frame})
+
+    return fix
+
+
+_CORNERS2 = np.array([[1, 1], [-1, 1], [-1, -1], [1, -1]], np.float32)  # a face's corners, in winding order
+
+
+def box_box(pa, ra, ha, pb, rb, hb, margin: float, ncon: int = 4):
+    """Contacts of box A (centre ``pa``, rotation ``ra``, half sizes ``ha``) against box B within
+    ``margin``, by MuJoCo C's rules (module doc): ``dist`` (ncon,) (1.0 where a slot is empty),
+    ``pos`` (ncon, 3) midway between the surfaces, and the normal (3,) from A to B."""
+    d = pb - pa
+
+    def separation(u):
+        return jnp.abs(d @ u) - jnp.abs(ra.T @ u) @ ha - jnp.abs(rb.T @ u) @ hb
+
+    face_axes = jnp.concatenate([ra.T, rb.T])                                   # (6, 3)
+    face_sep = jax.vmap(separation)(face_axes)
+    best = jnp.argmax(face_sep)                                                 # ties: A's first
+    cross = jnp.cross(ra.T[:, None, :], rb.T[None, :, :]).reshape(9, 3)
+    norm = jnp.linalg.norm(cross, axis=-1)
+    edge_axes = cross / jnp.where(norm > 1e-6, norm, 1.0)[:, None]
+    edge_sep = jnp.where(norm > 1e-6, jax.vmap(separation)(edge_axes), -jnp.inf)
+    be = jnp.argmax(edge_sep)
+    se, sf = edge_sep[be], face_sep[best]
+    aliased = (jnp.abs(edge_axes[be] @ face_axes[best]) > 0.99) & (se < sf + 0.05 * jnp.abs(sf) + 1e-15)
+    use_edge = (se - 1e-6 * jnp.abs(se) > sf) & ~aliased
+
+    # edge-edge: one contact at the midpoint of the two edges' closest points
+    axis = edge_axes[be] * jnp.where(d @ edge_axes[be] < 0, -1.0, 1.0)         # A -> B
+    ia, jb = be // 3, be % 3
+    on_a = pa + ra @ jnp.where(jnp.arange(3) != ia, ha * jnp.where(ra.T @ axis < 0, -1.0, 1.0), 0.0)
+    on_b = pb - rb @ jnp.where(jnp.arange(3) != jb, hb * jnp.where(rb.T @ axis < 0, -1.0, 1.0), 0.0)
+    da, db = ra[:, ia], rb[:, jb]
+    cos = da @ db
+    gap = on_b - on_a
+    den = 1.0 - cos * cos
+    s = jnp.clip(jnp.where(den > 1e-12, (da @ gap - cos * (db @ gap)) / jnp.where(den > 1e-12, den, 1.0), 0.0),
+                 -ha[ia], ha[ia])
+    t = jnp.clip(cos * s - db @ gap, -hb[jb], hb[jb])
+    s = jnp.clip(da @ gap + cos * t, -ha[ia], ha[ia])
+    wa, wb = on_a + s * da, on_b + t * db
+    edge_dist, edge_pos = (wb - wa) @ axis, 0.5 * (wa + wb)
+
+    # face: the incident face clipped by the reference face; its vertices are the incident
+    # corners over the reference face, the reference corners under the incident face, and
+    # the crossings of the two faces' edges
+    from_a = best < 3
+    k = best % 3
+    r_ref, h_ref, c_ref = (jnp.where(from_a, x, y) for x, y in ((ra, rb), (ha, hb), (pa, pb)))
+    r_inc, h_inc, c_inc = (jnp.where(from_a, y, x) for x, y in ((ra, rb), (ha, hb), (pa, pb)))
+    n = r_ref[:, k] * jnp.where((c_inc - c_ref) @ r_ref[:, k] < 0, -1.0, 1.0)    # reference -> incident
+    f_ref = c_ref + h_ref[k] * n
+    u = jnp.stack([r_ref[:, (k + 1) % 3], r_ref[:, (k + 2) % 3]])
+    e = jnp.stack([h_ref[(k + 1) % 3], h_ref[(k + 2) % 3]])
+    j = jnp.argmax(jnp.abs(r_inc.T @ n))
+    n_inc = -r_inc[:, j] * jnp.where(r_inc[:, j] @ n < 0, -1.0, 1.0)
+    f_inc = c_inc + h_inc[j] * n_inc
+    w = jnp.stack([r_inc[:, (j + 1) % 3], r_inc[:, (j + 2) % 3]])
+    g = jnp.stack([h_inc[(j + 1) % 3], h_inc[(j + 2) % 3]])
+    tol = 1 + 1e-5
+    p_inc = f_inc + (_CORNERS2 * g) @ w                                         # (4, 3)
+    q_ref = f_ref + (_CORNERS2 * e) @ u
+    cand, valid = [p_inc], [jnp.all(jnp.abs((p_inc - f_ref) @ u.T) <= e * tol, axis=-1)]
+    q_on_inc = q_ref + (((f_inc - q_ref) @ n_inc) / (n @ n_inc))[:, None] * n
+    cand.append(q_on_inc)
+    valid.append(jnp.all(jnp.abs((q_on_inc - f_inc) @ w.T) <= g * tol, axis=-1))
+    start, end = p_inc, jnp.roll(p_inc, -1, axis=0)
+    a2, b2 = (start - f_ref) @ u.T, (end - f_ref) @ u.T                         # in the reference plane
+    for dim in (0, 1):
+        step = b2[:, dim] - a2[:, dim]
+        ok_step = jnp.abs(step) > 1e-12
+        for side in (-1.0, 1.0):
+            lam = (side * e[dim] - a2[:, dim]) / jnp.where(ok_step, step, 1.0)
+            other = a2[:, 1 - dim] + lam * (b2[:, 1 - dim] - a2[:, 1 - dim])
+            cand.append(start + lam[:, None] * (end - start))
+            valid.append(ok_step & (lam >= 0) & (lam <= 1) & (jnp.abs(other) <= e[1 - dim] * tol))
+    cand, valid = jnp.concatenate(cand), jnp.concatenate(valid)                 # (24, ...)
+    depth = (cand - f_ref) @ n
+    keep = valid & (depth <= margin)
+    same = jnp.triu(jnp.linalg.norm(cand[:, None] - cand[None], axis=-1) < 1e-6, 1)
+    keep = keep & ~jnp.any(same & keep[:, None], axis=0)                       # coincident vertices once
+    # up to ncon of them: the deepest, then each the farthest from those already taken
+    picks, score, nearest = [], jnp.where(keep, -depth, -jnp.inf), None
+    for _ in range(ncon):
+        i = jnp.argmax(score)
+        picks.append((i, score[i] > -jnp.inf))
+        to_i = jnp.linalg.norm(cand - cand[i], axis=-1)
+        nearest = to_i if nearest is None else jnp.minimum(nearest, to_i)
+        score = jnp.where(keep & (nearest > 1e-6), nearest, -jnp.inf)
+    idx, taken = jnp.stack([p[0] for p in picks]), jnp.stack([p[1] for p in picks])
+    face_dist = jnp.where(taken, depth[idx], INACTIVE)
+    face_pos = cand[idx] - 0.5 * depth[idx][:, None] * n
+
+    first = jnp.arange(ncon) == 0
+    dist = jnp.where(use_edge, jnp.where(first & (edge_dist <= margin), edge_dist, INACTIVE), face_dist)
+    pos = jnp.where(use_edge, jnp.broadcast_to(edge_pos, face_pos.shape), face_pos)
+    normal = jnp.where(use_edge, axis, jnp.where(from_a, n, -n))
+    return dist, pos, normal
+
+
+def make_box_pair_contacts(m: mujoco.MjModel, pairs: Sequence[Tuple[str, str]]) -> Callable[[mjx.Data], mjx.Data]:
+    """``fix(d) -> d`` rewriting the MJX contacts of each (geom1, geom2) box pair of the model's
+    explicit pairs with :func:`box_box` (see the module doc); the normal points from geom1 to geom2."""
+    gid = lambda name: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, name)
+    box = mujoco.mjtGeom.mjGEOM_BOX
+    rewrites = []
+    for names in pairs:
+        g1, g2 = (gid(n) for n in names)
+        for name, g in zip(names, (g1, g2)):
+            if g < 0 or m.geom_type[g] != box:
+                raise ValueError(f"make_box_pair_contacts: {name!r} is not a box geom of the model")
+        slots = contact_slots(m, g1, g2)
+        if len(slots) != 4 or list(slots) != list(range(slots[0], slots[0] + 4)):
+            raise ValueError(f"make_box_pair_contacts: expected 4 consecutive MJX contact slots for "
+                             f"{tuple(names)}, found {list(slots)} (is the pair in the model?)")
+        (pair,) = [i for i in range(m.npair) if (m.pair_geom1[i], m.pair_geom2[i]) == (g1, g2)]
+        half1, half2 = (jnp.asarray(m.geom_size[g], jnp.float32) for g in (g1, g2))
+        rewrites.append((g1, g2, half1, half2, int(slots[0]), float(m.pair_margin[pair])))
+
+    def fix(d: mjx.Data) -> mjx.Data:
+        c = d._impl.contact
+        dist, pos, frame = c.dist, c.pos, c.frame
+        for g1, g2, half1, half2, first, margin in rewrites:
+            dd, pp, normal = box_box(d.geom_xpos[g1], d.geom_xmat[g1], half1,
+                                     d.geom_xpos[g2], d.geom_xmat[g2], half2, margin)
+            dist = jax.lax.dynamic_update_slice(dist, dd, (first,))
+            pos = jax.lax.dynamic_update_slice(pos, pp, (first, 0))
+            frame = jax.lax.dynamic_update_slice(frame, jnp.broadcast_to(mjx_math.make_frame(normal), (4, 3, 3)),
+                                                 (first, 0, 0))
         return d.tree_replace({"_impl.contact.dist": dist, "_impl.contact.pos": pos,
                                "_impl.contact.frame": frame})
 

@@ -51,6 +51,10 @@ class FetchConfig(EnvConfig):
         MuJoCo C finds them (``envs/fetch/contacts.py``): MJX's box-box collider misplaces
         them, and the gripper then ends 4-5 mm from the C engine after one touch of the
         table; False keeps MJX's own (measured in envs/fetch/README.md).
+    exact_object_contacts: rewrite the block's box-box contacts (fingers-block, table-block) of
+        Push and PickAndPlace (Slide's puck is a mesh) the same way, with a box-box collider
+        following MuJoCo C's rules (``envs/fetch/contacts.py``): MJX's drops the contacts
+        within a pair's margin and repeats points to fill its slots; False keeps MJX's own.
     physics_limit: |qvel| above this (or any non-finite value) counts as exploded physics.
     """
 
@@ -61,6 +65,7 @@ class FetchConfig(EnvConfig):
     weld_bias: bool = True
     fast_kinematics: bool = True
     exact_finger_table: bool = True
+    exact_object_contacts: bool = True
     physics_limit: float = 1e3
 
     def validate(self) -> None:
@@ -70,7 +75,8 @@ class FetchConfig(EnvConfig):
                 raise ValueError(f"Fetch: {name} must be a positive int, got {v!r}")
         if self.substeps > 200:
             raise ValueError(f"Fetch: substeps must be <= 200, got {self.substeps!r}")
-        for name in ("palm_contact", "weld_bias", "fast_kinematics", "exact_finger_table"):
+        for name in ("palm_contact", "weld_bias", "fast_kinematics", "exact_finger_table",
+                     "exact_object_contacts"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"Fetch: {name} must be a bool, got {getattr(self, name)!r}")
         if not isinstance(self.physics_limit, (int, float)) or not self.physics_limit > 0:
@@ -123,8 +129,20 @@ class FetchEnv(GoalEnv):
         self.mx = mjx.put_model(m)
         self._data0 = mjx.make_data(m)
         assert m.nsensor == 0  # physics_step skips mjx.forward's (empty) sensor stages
-        fix = (fc.make_finger_table_contacts(m, fm.FINGER_GEOMS, fm.TABLE_BODY)
-               if config.exact_finger_table else None)
+        fixes = []
+        if config.exact_finger_table:
+            fixes.append(fc.make_finger_table_contacts(m, fm.FINGER_GEOMS, fm.TABLE_BODY))
+        obj = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, fm.OBJECT_GEOM)
+        if config.exact_object_contacts and obj >= 0 and m.geom_type[obj] == mujoco.mjtGeom.mjGEOM_BOX:
+            pairs = [(finger, fm.OBJECT_GEOM) for finger in fm.FINGER_GEOMS] + [(fm.TABLE_BODY, fm.OBJECT_GEOM)]
+            fixes.append(fc.make_box_pair_contacts(m, pairs))
+        fix = None
+        if fixes:
+            def fix(d):  # after MJX's collision stage, each rewrite in turn
+                for rewrite in fixes:
+                    d = rewrite(d)
+                return d
+        self._contact_fix = fix
         if config.fast_kinematics:
             self._kinematics = fk.make_kinematics(m)
         else:
@@ -287,7 +305,7 @@ class FetchEnv(GoalEnv):
         when ``config.fast_kinematics`` (see ``envs/fetch/kinematics.py``).
         """
         m = self.mx
-        if not (self.config.weld_bias or self.config.fast_kinematics or self.config.exact_finger_table):
+        if not (self.config.weld_bias or self.config.fast_kinematics or self._contact_fix is not None):
             return mjx.step(m, d)
         d = self._fwd_position(d)
         d = mjx.fwd_velocity(m, d)
