@@ -226,15 +226,30 @@ def test_push_scripted_success_matches_reference():
     assert same >= 2
 
 
+def constrained_forward(m, d, after_collision):
+    """MJX's forward dynamics through the constraint solve at the C state ``d`` (float32 matmuls at
+    full precision), with ``after_collision`` (a contact rewrite, or None) after its collision stage."""
+    from mujoco import mjx
+
+    from envs.fetch import kinematics
+    mx = mjx.put_model(m)
+    fwd = kinematics.make_fwd_position(mx, lambda x: mjx.kinematics(mx, x), after_collision)
+
+    def run(x):
+        x = mjx.fwd_acceleration(mx, mjx.fwd_actuation(mx, mjx.fwd_velocity(mx, fwd(x))))
+        return mjx.solve(mx, x)
+    with jax.default_matmul_precision("highest"):
+        return jax.jit(run)(mjx.put_data(m, d))
+
+
 def test_exact_finger_table_contacts_match_mujoco_c():
     """``envs.fetch.contacts``: at a state of Push random episode 6 where both fingers lie on the
     table (step 32), the rewritten finger-table contacts are MuJoCo C's (same points, distances,
     normals), and the constrained accelerations follow C's, where MJX's own box-box contacts
     miss one finger and give accelerations up to 3x off."""
     import mujoco
-    from mujoco import mjx
 
-    from envs.fetch import contacts, kinematics, model as fm
+    from envs.fetch import contacts, model as fm
 
     f = fixture("FetchPush")
     host = HostFetch("FetchPush")
@@ -249,19 +264,8 @@ def test_exact_finger_table_contacts_match_mujoco_c():
                         for c in d.contact[:d.ncon] if "finger" in name(c.geom1) and name(c.geom2) == "table0")
     assert len(c_contacts) == 7  # 3 + 4 corners within the margin
 
-    mx = mjx.put_model(m)
     fix = contacts.make_finger_table_contacts(m, fm.FINGER_GEOMS, fm.TABLE_BODY)
-
-    def forward(after_collision):
-        fwd = kinematics.make_fwd_position(mx, lambda x: mjx.kinematics(mx, x), after_collision)
-
-        def run(x):
-            x = mjx.fwd_acceleration(mx, mjx.fwd_actuation(mx, mjx.fwd_velocity(mx, fwd(x))))
-            return mjx.solve(mx, x)
-        with jax.default_matmul_precision("highest"):
-            return jax.jit(run)(mjx.put_data(m, d))
-
-    fixed, plain = forward(fix), forward(None)
+    fixed, plain = constrained_forward(m, d, fix), constrained_forward(m, d, None)
     con = fixed._impl.contact
     geoms, dist, pos, frame = (np.asarray(x) for x in (con.geom, con.dist, con.pos, con.frame))
     table = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "table0")
@@ -382,9 +386,8 @@ def test_exact_object_contacts_follow_mujoco_c():
     constrained accelerations follow C's, where MJX's own box-box contacts (one table-block
     point repeated, points on the reference face) give accelerations ~1.1x off."""
     import mujoco
-    from mujoco import mjx
 
-    from envs.fetch import contacts, kinematics, model as fm
+    from envs.fetch import contacts, model as fm
 
     f = fixture("FetchPush")
     host = HostFetch("FetchPush")
@@ -398,20 +401,8 @@ def test_exact_object_contacts_follow_mujoco_c():
     c_contacts = sorted((name(c.geom1), name(c.geom2), *np.round(c.pos, 4), round(float(c.dist), 4))
                         for c in d.contact[:d.ncon] if block(c.geom1, c.geom2))
     assert {c[0] for c in c_contacts} == {"robot0:l_gripper_finger_link", "table0"}
-    mx = mjx.put_model(m)
-    env = envs.make("FetchPush")
     table_only = contacts.make_finger_table_contacts(m, fm.FINGER_GEOMS, fm.TABLE_BODY)
-
-    def forward(after_collision):
-        fwd = kinematics.make_fwd_position(mx, lambda x: mjx.kinematics(mx, x), after_collision)
-
-        def run(x):
-            x = mjx.fwd_acceleration(mx, mjx.fwd_actuation(mx, mjx.fwd_velocity(mx, fwd(x))))
-            return mjx.solve(mx, x)
-        with jax.default_matmul_precision("highest"):
-            return jax.jit(run)(mjx.put_data(m, d))
-
-    fixed, plain = forward(env._contact_fix), forward(table_only)
+    fixed, plain = constrained_forward(m, d, envs.make("FetchPush")._contact_fix), constrained_forward(m, d, table_only)
     con = fixed._impl.contact
     geoms, dist, pos = (np.asarray(x) for x in (con.geom, con.dist, con.pos))
     ours = sorted((name(g1), name(g2), *np.round(p, 4), round(float(dd), 4))

@@ -72,6 +72,15 @@ def contact_slots(m: mujoco.MjModel, geom1: int, geom2: int) -> np.ndarray:
     return np.flatnonzero((order[:, 0] == geom1) & (order[:, 1] == geom2))
 
 
+def _first_of_four_slots(m: mujoco.MjModel, g1: int, g2: int, caller: str, names) -> int:
+    """The first of the pair's four consecutive MJX contact slots (what MJX's box-box allots)."""
+    slots = contact_slots(m, g1, g2)
+    if len(slots) != 4 or list(slots) != list(range(slots[0], slots[0] + 4)):
+        raise ValueError(f"{caller}: expected 4 consecutive MJX contact slots for {tuple(names)}, "
+                         f"found {list(slots)} (is the pair in the model?)")
+    return int(slots[0])
+
+
 def make_finger_table_contacts(m: mujoco.MjModel, fingers: Sequence[str],
                                table: str) -> Callable[[mjx.Data], mjx.Data]:
     """``fix(d) -> d`` rewriting each (finger, table) box pair's MJX contacts (see the module doc)."""
@@ -86,12 +95,9 @@ def make_finger_table_contacts(m: mujoco.MjModel, fingers: Sequence[str],
         f = gid(name)
         if f < 0 or m.geom_type[f] != box:
             raise ValueError(f"make_finger_table_contacts: {name!r} is not a box geom of the model")
-        slots = contact_slots(m, f, t)
-        if len(slots) != 4 or list(slots) != list(range(slots[0], slots[0] + 4)):
-            raise ValueError(f"make_finger_table_contacts: expected 4 consecutive MJX contact slots for "
-                             f"({name}, {table}), found {list(slots)} (is the pair in the model?)")
+        first = _first_of_four_slots(m, f, t, "make_finger_table_contacts", (name, table))
         corners = jnp.asarray(_SIGNS * m.geom_size[f], jnp.float32)  # (8, 3) in the finger's frame
-        per_finger.append((f, int(slots[0]), corners))
+        per_finger.append((f, first, corners))
 
     def fix(d: mjx.Data) -> mjx.Data:
         c = d._impl.contact
@@ -226,13 +232,10 @@ def make_box_pair_contacts(m: mujoco.MjModel, pairs: Sequence[Tuple[str, str]]) 
         for name, g in zip(names, (g1, g2)):
             if g < 0 or m.geom_type[g] != box:
                 raise ValueError(f"make_box_pair_contacts: {name!r} is not a box geom of the model")
-        slots = contact_slots(m, g1, g2)
-        if len(slots) != 4 or list(slots) != list(range(slots[0], slots[0] + 4)):
-            raise ValueError(f"make_box_pair_contacts: expected 4 consecutive MJX contact slots for "
-                             f"{tuple(names)}, found {list(slots)} (is the pair in the model?)")
+        first = _first_of_four_slots(m, g1, g2, "make_box_pair_contacts", names)
         (pair,) = [i for i in range(m.npair) if (m.pair_geom1[i], m.pair_geom2[i]) == (g1, g2)]
         half1, half2 = (jnp.asarray(m.geom_size[g], jnp.float32) for g in (g1, g2))
-        rewrites.append((g1, g2, half1, half2, int(slots[0]), float(m.pair_margin[pair])))
+        rewrites.append((g1, g2, half1, half2, first, float(m.pair_margin[pair])))
 
     def fix(d: mjx.Data) -> mjx.Data:
         c = d._impl.contact

@@ -16,7 +16,7 @@ goal; the MJX ``Data`` is rebuilt from it on every step (no contact arrays are s
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Dict, Optional
+from typing import Dict, Optional
 
 import jax
 import jax.numpy as jnp
@@ -136,13 +136,12 @@ class FetchEnv(GoalEnv):
         if config.exact_object_contacts and obj >= 0 and m.geom_type[obj] == mujoco.mjtGeom.mjGEOM_BOX:
             pairs = [(finger, fm.OBJECT_GEOM) for finger in fm.FINGER_GEOMS] + [(fm.TABLE_BODY, fm.OBJECT_GEOM)]
             fixes.append(fc.make_box_pair_contacts(m, pairs))
-        fix = None
-        if fixes:
-            def fix(d):  # after MJX's collision stage, each rewrite in turn
-                for rewrite in fixes:
-                    d = rewrite(d)
-                return d
-        self._contact_fix = fix
+
+        def rewrite_contacts(d):  # after MJX's collision stage, each rewrite in turn
+            for rewrite in fixes:
+                d = rewrite(d)
+            return d
+        fix = self._contact_fix = rewrite_contacts if fixes else None
         if config.fast_kinematics:
             self._kinematics = fk.make_kinematics(m)
         else:
