@@ -46,7 +46,7 @@ class FetchConfig(EnvConfig):
         the same outputs as ``mjx.kinematics`` to float32 rounding, faster) in the physics
         step, the action's mocap target and the observation; False runs MJX's generic
         ``mjx.kinematics`` (for checking), and ``mjx.fwd_position`` itself when
-        ``exact_finger_table`` is off too.
+        ``exact_finger_table`` and ``exact_object_contacts`` are off too.
     exact_finger_table: rewrite the finger-table contacts after MJX's collision stage as
         MuJoCo C finds them (``envs/fetch/contacts.py``): MJX's box-box collider misplaces
         them, and the gripper then ends 4-5 mm from the C engine after one touch of the
