@@ -6,13 +6,16 @@
 
 The adapter keeps our :class:`envs.core.State` as brax's ``pipeline_state`` (so
 ``AutoResetWrapper`` restores it exactly) and exposes ``obs`` as one flat float32
-vector ``[observation, desired_goal]``, the form brax's trainers take.
+vector ``[observation, desired_goal]`` (plus any other keys the env observes, e.g.
+GridWorld's ``position``), the form brax's trainers take.
 ``metrics["is_success"]`` carries success.  Brax's trainers are for continuous
 actions: use them with ``Box`` environments; discrete environments still work
 with brax's wrappers (``action_size`` is then the number of actions).
 """
 
 from __future__ import annotations
+
+import math
 
 import jax
 import jax.numpy as jnp
@@ -21,12 +24,18 @@ from brax.envs import base as brax_base
 from envs.core import Discrete, GoalEnv, State
 
 
+GOAL_KEYS = ("achieved_goal", "desired_goal")
+
+
 def flat_observation(obs) -> jax.Array:
-    """``[observation, desired_goal]`` flattened to one float32 vector."""
-    return jnp.concatenate([
-        jnp.ravel(obs["observation"]).astype(jnp.float32),
-        jnp.ravel(obs["desired_goal"]).astype(jnp.float32),
-    ])
+    """``[observation, <other keys, sorted>, desired_goal]`` flattened to one float32 vector.
+
+    The other keys are what the agent sees besides ``observation`` (GridWorld's ``position``:
+    its map image does not show the agent); ``achieved_goal`` is left out (a function of the state).
+    """
+    extra = sorted(k for k in obs if k != "observation" and k not in GOAL_KEYS)
+    parts = [obs["observation"]] + [obs[k] for k in extra] + [obs["desired_goal"]]
+    return jnp.concatenate([jnp.ravel(x).astype(jnp.float32) for x in parts])
 
 
 class BraxGoalEnv(brax_base.Env):
@@ -55,14 +64,9 @@ class BraxGoalEnv(brax_base.Env):
 
     @property
     def observation_size(self) -> int:
-        spec = self.goal_env.spec
-        size = 1
-        for d in spec.observation_shape:
-            size *= d
-        goal = 1
-        for d in spec.goal_shape:
-            goal *= d
-        return size + goal
+        """Length of :func:`flat_observation`, from the shapes of a traced reset (nothing runs)."""
+        obs = jax.eval_shape(lambda key: self.goal_env.reset(key).obs, jax.random.key(0))
+        return sum(math.prod(x.shape) for k, x in obs.items() if k not in ("achieved_goal",))
 
     @property
     def action_size(self) -> int:

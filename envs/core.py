@@ -275,7 +275,8 @@ class GoalEnv:
 
 
 def auto_reset_step(env: GoalEnv, state: State, action: Array, key: Array) -> Tuple[State, State]:
-    """Step, and where the episode ended start a fresh one from ``key``.
+    """Step, and where the episode ended start a fresh one from ``key``.  One environment, as
+    ``step`` and ``reset`` are: ``jax.vmap`` it over a batch.
 
     Returns ``(stepped, next_state)``: ``stepped`` is the raw result of the step
     (its reward/done/info describe the finished transition, for learning);

@@ -375,7 +375,9 @@ def make_train(env: GoalEnv, config: ContinuousConfig, eval_key: Optional[jax.Ar
         """Observation stats from every real state.  Goal stats as baselines' HER: the goals of the
         transitions the RL updates draw from these episodes (HER-relabelled with ``her_prob``;
         in expectation, :func:`replay.her_goal_weights`), so far desired goals are not clipped by
-        stats of achieved goals alone; HID alone: the desired goal and every real achieved goal."""
+        stats of achieved goals alone; HID alone: the desired goal and every real achieved goal.
+        With RL the RL's draws alone set the stats, also for the HID net's achieved-goal inputs
+        (with ``her_prob = 0`` these are desired goals only; inputs are clipped at ``norm_clip`` std)."""
         her_weights = replay.her_goal_weights(episodes.length, t_len, c.her_prob, c.her_strategy) if c.uses_rl else None
         obs_norm, goal_norm = episode_normalizer_update(runner.obs_norm, runner.goal_norm, env, episodes, t_len, her_weights)
         return runner.replace(obs_norm=obs_norm, goal_norm=goal_norm)

@@ -361,7 +361,8 @@ def make_train(env: GoalEnv, config: PPOConfig, eval_key: Optional[jax.Array] = 
         trains on (the desired goal, or with ``her_prob`` one achieved goal, per episode; in
         expectation, :func:`replay.whole_episode_goal_weights`), so far desired goals are not
         clipped by stats of achieved goals alone; HID alone: the desired goal and every real
-        achieved goal."""
+        achieved goal.  With RL the RL's goals alone set the stats, also for the HID net's
+        achieved-goal inputs (with ``her_prob = 0`` desired goals only; inputs are clipped)."""
         her_weights = (replay.whole_episode_goal_weights(episodes.length, t_len, c.her_prob, c.her_strategy)
                        if c.uses_rl else None)
         obs_norm, goal_norm = episode_normalizer_update(runner.obs_norm, runner.goal_norm, env, episodes, t_len,

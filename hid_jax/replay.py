@@ -1,7 +1,7 @@
 """Replay buffers as pure ``init / add / sample`` functions over pytrees (flashbax style).
 
-* :class:`EpisodeReplay` keeps whole episodes (for DQN, DDPG and HER): sampling picks an
-  episode, a real step ``t`` and, with probability ``her_prob``, relabels the goal
+* :class:`EpisodeReplay` keeps whole episodes (for DQN, DDPG and HER): sampling picks a
+  transition ``(episode, t)`` uniformly over all stored ones and, with probability ``her_prob``, relabels the goal
   to a future achieved goal of the same episode ("future" strategy, HER).
   :func:`relabel_whole_episodes` is on-policy HER (PPO): one goal per episode.
 * :class:`ItemBuffer` keeps ``num_slots`` independent ring buffers of flat items,
@@ -79,18 +79,35 @@ def _check_her_strategy(strategy: str) -> None:
         raise ValueError(f"HER strategy must be one of {HER_STRATEGIES}, got {strategy!r}")
 
 
+def uniform_transitions(buf: EpisodeReplay, key: jax.Array, batch: int) -> Tuple[jax.Array, jax.Array]:
+    """``(episode, step)`` indices of ``batch`` transitions drawn uniformly over every stored one.
+
+    An episode is drawn in proportion to its length, as from a replay of transitions (the
+    authors' DQN): drawing the episode first would favour the steps of short (successful)
+    episodes on tasks that end on success.  Episodes of length 0 are never drawn; an empty
+    buffer gives index 0.
+    """
+    capacity = buf.data.length.shape[0]
+    lengths = jnp.where(jnp.arange(capacity) < buf.size, buf.data.length, 0)
+    ends = jnp.cumsum(lengths)  # transitions of episodes 0..e
+    u = jax.random.randint(key, (batch,), 0, jnp.maximum(ends[-1], 1))
+    # the unrolled binary search: ~log2(capacity) fused steps, no loop on the GPU
+    ep = jnp.minimum(jnp.searchsorted(ends, u, side="right", method="scan_unrolled"), capacity - 1)
+    return ep, u - (ends[ep] - lengths[ep])
+
+
 def episode_replay_sample(buf: EpisodeReplay, env: GoalEnv, key: jax.Array, batch: int, her_prob: float,
                           strategy: str = "future") -> Transitions:
-    """Sample ``batch`` transitions; with prob ``her_prob`` relabel the goal (HER).
+    """Sample ``batch`` transitions, uniformly over every stored one (:func:`uniform_transitions`);
+    with prob ``her_prob`` relabel the goal (HER).
 
     ``strategy="future"``: to the achieved goal of a uniformly drawn later state of
     the same episode; ``"final"``: to the episode's last achieved goal.
     """
     _check_her_strategy(strategy)
-    k_ep, k_t, k_f, k_her = jax.random.split(key, 4)
-    ep = jax.random.randint(k_ep, (batch,), 0, jnp.maximum(buf.size, 1))
+    k_tr, k_f, k_her = jax.random.split(key, 3)
+    ep, t = uniform_transitions(buf, k_tr, batch)
     length = jnp.maximum(buf.data.length[ep], 1)
-    t = jnp.floor(jax.random.uniform(k_t, (batch,)) * length).astype(jnp.int32)
     # future index in [t + 1, length]
     future = t + 1 + jnp.floor(jax.random.uniform(k_f, (batch,)) * (length - t)).astype(jnp.int32)
     if strategy == "final":
@@ -200,6 +217,7 @@ def item_buffer_add(buf: ItemBuffer, items: Any, slot: jax.Array, mask: jax.Arra
     """Insert the rows of ``items`` where ``mask``, row i into slot ``slot[i]`` (compacted, in order).
 
     If one call brings more than ``capacity`` items for a slot, the last ``capacity`` are kept.
+    Rows whose slot is outside ``[0, num_slots)`` are not stored (and change no other slot).
     """
     num_slots, capacity = buf.insert.shape[0], jax.tree.leaves(buf.data)[0].shape[1]
     one_hot = (slot[:, None] == jnp.arange(num_slots)[None, :]) & mask[:, None]  # (n, num_slots)
@@ -207,7 +225,7 @@ def item_buffer_add(buf: ItemBuffer, items: Any, slot: jax.Array, mask: jax.Arra
     pos_in_slot = jnp.sum(jnp.where(one_hot, rank, 0), axis=1)
     added = jnp.sum(one_hot, axis=0).astype(jnp.int32)
     slot_c = jnp.clip(slot, 0, num_slots - 1)
-    keep = mask & (pos_in_slot >= added[slot_c] - capacity)
+    keep = mask & one_hot.any(axis=1) & (pos_in_slot >= added[slot_c] - capacity)
     index = (buf.insert[slot_c] + pos_in_slot) % capacity
     row = jnp.where(keep, slot_c, num_slots)  # out of range -> dropped
     data = jax.tree.map(lambda d, x: d.at[row, index].set(x, mode="drop"), buf.data, items)

@@ -31,7 +31,8 @@ class Episodes:
     action:   (E, T, ...)  action taken at s_t ((E, T) discrete, (E, T, A) continuous)
     reward:   (E, T)       reward of transition t -> t+1
     length:   (E,)         number of real steps L: states 0..L and actions 0..L-1 are valid
-    success:  (E,)         1.0 if the episode reached its goal
+    success:  (E,)         is_success at the episode's last real state L (Plappert et al.'s metric:
+              an episode that touched the goal and left it counts 0 on never-terminal envs)
     observation: (E, T+1, ...) ``obs["observation"]`` of every state where the env
               ``stores_observations`` (goal-free and costly to recompute), else None
     """

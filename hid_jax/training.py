@@ -322,8 +322,10 @@ def run(trainer: Trainer, keys: jax.Array, on_chunk: Optional[Callable[[int, Dic
     try:
         if compile_apart and start < trainer.num_chunks:  # after the restore: a refused resume compiles nothing
             chunk = compiled_apart(trainer, mesh, abstract)
-        if stop_requested() is not None and start < trainer.num_chunks:  # stopped before this run began
-            raise Interrupted(stop_requested(), start, manager is not None and start > 0,
+        # stopped before this run began (agreed, so no process enters the first chunk's collectives alone)
+        early = _agreed_stop(stop_requested()) if start < trainer.num_chunks else None
+        if early is not None:
+            raise Interrupted(early, start, manager is not None and start > 0,
                               str(checkpoint.directory) if manager is not None else None)
         for i in range(start, trainer.num_chunks):
             with jax.set_mesh(mesh):

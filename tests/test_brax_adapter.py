@@ -94,10 +94,14 @@ def test_brax_wrappers_drive_bitflip(episode_length):
 def test_brax_wrapped_gridworld_steps():
     env = envs.make("GridWorld", size=8)
     benv = brax_training.wrap(to_brax(env), episode_length=10)
-    assert benv.observation_size == 8 * 8 * 2 + 2 and benv.action_size == 8
+    size = 8 * 8 * 2 + 2 + 2  # map image (obstacles, goal), the agent's position, the goal
+    assert benv.observation_size == size and benv.action_size == 8
     s = jax.jit(benv.reset)(jax.random.split(jax.random.PRNGKey(0), 4))
     step = jax.jit(benv.step)
     for t in range(12):
         s = step(s, jnp.full((4,), t % 8, jnp.int32))
-    assert s.obs.shape == (4, 8 * 8 * 2 + 2)
+        # the flat vector shows where the agent is (the image does not)
+        np.testing.assert_array_equal(np.asarray(s.obs[:, 128:130]), np.asarray(s.pipeline_state.sim.position))
+        np.testing.assert_array_equal(np.asarray(s.obs[:, 130:]), np.asarray(s.pipeline_state.sim.goal))
+    assert s.obs.shape == (4, size)
     assert np.all(np.asarray(s.info["steps"]) <= 10)

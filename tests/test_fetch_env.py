@@ -145,6 +145,9 @@ def test_reach_with_goal_and_batched_reward():
     assert r.shape == (5, 6)
     np.testing.assert_array_equal(np.asarray(r[0]), -(d > 0.05).astype(np.float32))
     np.testing.assert_array_equal(np.asarray(env.is_success(ag, dg)), np.asarray(r + 1))
+    # a NaN goal is a failure by both, not the success reward
+    nan = env.compute_reward(jnp.zeros(3), jnp.full(3, jnp.nan))
+    assert float(nan) == -1.0 and float(env.is_success(jnp.zeros(3), jnp.full(3, jnp.nan))) == 0.0
 
 
 def test_reach_stored_state_resumes_exactly():

@@ -282,6 +282,33 @@ def test_item_buffer_slots_and_wraparound():
     empty = replay.item_buffer_init({"x": jnp.zeros(())}, 2, 4)
     _, valid = replay.item_buffer_sample(empty, jax.random.key(0), 8, jnp.array([True, True]))
     assert not bool(valid.any())
+    # a row for a slot that does not exist is not stored and leaves the real slots' rows alone
+    two = replay.item_buffer_add(replay.item_buffer_init({"x": jnp.zeros(())}, 2, 4), {"x": jnp.array([1.0, 2.0, 3.0])},
+                                 jnp.array([1, 5, 1]), jnp.ones(3, bool))
+    np.testing.assert_array_equal(two.size, [0, 2])
+    np.testing.assert_array_equal(two.data["x"][1], [1.0, 3.0, 0.0, 0.0])
+
+
+def test_episode_replay_draws_transitions_uniformly():
+    """Every stored transition is equally likely, whatever its episode's length (as a replay of
+    transitions), steps stay inside their episode, and rows past ``size`` are never drawn."""
+    env = envs.make("BitFlip", n_bits=4, episode_length=5)
+    starts = jax.vmap(env.reset)(jax.random.split(jax.random.key(0), 4))
+    eps = rollout_from(env, lambda p, obs, k: jax.random.randint(k, obs["observation"].shape[:1], 0, 4), None,
+                       jax.random.key(1), starts, 5)
+    eps = eps.replace(length=jnp.array([5, 1, 0, 2], jnp.int32))  # one empty episode: never drawn
+    buf = replay.episode_replay_add(replay.episode_replay_init(eps, 6), eps)  # capacity 6, 4 filled
+    n = 80_000
+    ep, t = map(np.asarray, jax.jit(replay.uniform_transitions, static_argnums=2)(buf, jax.random.key(3), n))
+    lengths = np.array([5, 1, 0, 2])
+    assert ep.max() < 4 and np.all(t >= 0) and np.all(t < lengths[ep])
+    counts = np.zeros((4, 5))
+    np.add.at(counts, (ep, t), 1)
+    real = np.arange(5)[None, :] < lengths[:, None]
+    np.testing.assert_allclose(counts[real] / n, 1 / lengths.sum(), atol=0.006)  # 8 transitions, 1/8 each
+    assert counts[~real].sum() == 0
+    batch = replay.episode_replay_sample(buf, env, jax.random.key(4), 512, her_prob=0.0)
+    np.testing.assert_allclose(batch.reward, env.compute_reward(batch.next_obs["achieved_goal"], batch.goal))
 
 
 def test_her_relabels_to_future_achieved_goals():
@@ -335,11 +362,11 @@ def test_her_goal_weights_are_the_samplers_goal_mix(strategy):
     desired_w, achieved_w = replay.her_goal_weights(eps.length, 5, her_prob, strategy)
     lengths = np.asarray(eps.length)
     np.testing.assert_allclose(np.asarray(desired_w) + np.asarray(achieved_w).sum(1), lengths, rtol=1e-6)
-    for e in range(3):  # episodes are drawn uniformly, then t uniformly over the episode's L steps
+    for e in range(3):  # transitions are drawn uniformly: episode e's L weights per sum(L) draws
         share = lambda g: np.mean(np.all(goals == g, axis=1))
-        np.testing.assert_allclose(share(desired[e]), desired_w[e] / lengths[e] / 3, atol=0.006)
+        np.testing.assert_allclose(share(desired[e]), desired_w[e] / lengths.sum(), atol=0.006)
         for j in range(6):
-            np.testing.assert_allclose(share(achieved[e, j]), achieved_w[e, j] / lengths[e] / 3, atol=0.006)
+            np.testing.assert_allclose(share(achieved[e, j]), achieved_w[e, j] / lengths.sum(), atol=0.006)
         # brute force: transition t relabels to each later index alike ("future") or to index L ("final")
         brute = np.zeros(6)
         for t in range(lengths[e]):

@@ -33,8 +33,10 @@ point to fill its four slots (each copy a constraint row: a stiffer contact), an
 points on the reference face where C puts them midway between the surfaces. At 446 states
 of 40 scripted FetchPush episodes with finger-block contacts, this collider gives C's contact
 count for all 892 finger-block pairs, and C's points to float32 rounding but in the 4 states
-where C has 5 (one point then differs). The finger-table rewrite above predates it; box_box
-could replace it (not tried).
+where C has 5 (one point then differs). C's collider also returns some points a little beyond
+the margin (a review's 400 random box pairs: 153 had one); MJX's solver turns a contact row on
+only below its margin, so such points would change nothing here and are not made. The finger-table
+rewrite above predates it; box_box could replace it (not tried).
 """
 
 from __future__ import annotations

@@ -208,8 +208,10 @@ class FetchEnv(GoalEnv):
         return state.sim.goal
 
     def compute_reward(self, achieved_goal: jax.Array, desired_goal: jax.Array) -> jax.Array:
+        # gymnasium-robotics' -(d > threshold) for every finite d; a NaN distance (a NaN goal)
+        # is a failure, -1, as is_success says, not the success reward 0
         d = jnp.linalg.norm(achieved_goal - desired_goal, axis=-1)
-        return -(d > fm.DISTANCE_THRESHOLD).astype(jnp.float32)
+        return -jnp.logical_not(d <= fm.DISTANCE_THRESHOLD).astype(jnp.float32)
 
     def is_success(self, achieved_goal: jax.Array, desired_goal: jax.Array) -> jax.Array:
         d = jnp.linalg.norm(achieved_goal - desired_goal, axis=-1)
