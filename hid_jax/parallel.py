@@ -25,7 +25,8 @@ differs, so N devices reproduce 1 device up to the order of float sums.
 What XLA makes of it (checked on the compiled HLO, tests/test_multidevice.py): the
 rollout and TEST run on ``num_envs / N`` envs per device; sampling a batch from a
 buffer sharded along the sampled axis is a masked local gather on each device plus
-an all-reduce of the *batch* (never an all-gather of the buffer), after which the
+an all-reduce of the *batch* (never an all-gather of the buffer; the episode replay's
+uniform transition draw all-gathers only the episode lengths, 4 bytes per episode), after which the
 losses run on ``batch / N`` rows per device and the gradients are all-reduced; adding
 to a buffer all-gathers only the new episodes / candidate pairs.  (For a buffer barely
 larger than the batch XLA's cost model may all-gather that tiny buffer instead.)

@@ -50,7 +50,8 @@ def check_common(r: dict, kind: str):
     assert r["param_leaves"] and all(v == [1, True] for v in r["param_leaves"].values()), r["param_leaves"]
     assert all(v == [1, True] for v in r["other_leaves"].values())
     # the compiled chunk: no collective moves anything of a buffer's size (sampling = masked local
-    # gather + a reduction of the batch); the gradient all-reduce is there
+    # gather + a reduction of the batch) but the episode lengths (4 bytes per stored episode) for
+    # the uniform transition draw; the gradient all-reduce is there
     assert r["buffer_sized_collectives"] == [], r["buffer_sized_collectives"]
     assert r["all_reduces"] >= 1
     assert r["indivisible_error"] and "does not divide over 4 devices" in r["indivisible_error"]
@@ -155,7 +156,7 @@ def _job(kind: str, out: Path) -> dict:
     _, chunk = training.jitted(trainer, mesh4)
     with jax.set_mesh(mesh4):
         hlo = chunk.lower(runner4).compile().as_text()
-    result.update(_collectives(hlo, {REPLAY_EPISODES[kind], HID_ITEMS[kind]}))
+    result.update(_collectives(hlo, {REPLAY_EPISODES[kind], HID_ITEMS[kind]}, REPLAY_EPISODES[kind]))
 
     def error_of(cfg, mesh=mesh4):
         try:
@@ -225,18 +226,25 @@ def _maxdiff(a, b, scaled: bool = False) -> float:
     return float(np.max(np.abs(a - b) / ((1.0 + np.abs(b)) if scaled else 1.0)))
 
 
-def _collectives(hlo: str, buffer_sizes) -> dict:
-    """Collectives of a compiled module; any whose shapes carry a buffer capacity is reported."""
-    found, sized = {}, []
+def _collectives(hlo: str, buffer_sizes, replay_episodes: int) -> dict:
+    """Collectives of a compiled module; any whose shapes carry a buffer capacity is reported,
+    apart from gathers of the episode lengths alone (int32, capacity last: one number per stored
+    episode, which the uniform transition draw needs whole), which are listed apart."""
+    found, sized, lengths = {}, [], []
     for line in hlo.splitlines():
         m = re.search(r"= (.+?) (all-gather|all-reduce|reduce-scatter|all-to-all|collective-permute)(-start)?\(", line)
         if not m:
             continue
         found[m.group(2)] = found.get(m.group(2), 0) + 1
-        dims = {int(d) for shape in re.findall(r"\[([\d,]*)\]", m.group(1)) for d in shape.split(",") if d}
-        if dims & set(buffer_sizes):
-            sized.append(f"{m.group(2)} {m.group(1)}")
-    return {"buffer_sized_collectives": sized, "all_reduces": found.get("all-reduce", 0), "collectives": found}
+        shapes = re.findall(r"(\w+)\[([\d,]*)\]", m.group(1))
+        dims = {int(d) for _, shape in shapes for d in shape.split(",") if d}
+        if not dims & set(buffer_sizes):
+            continue
+        only_lengths = m.group(2) == "all-gather" and all(
+            dtype == "s32" and shape.split(",")[-1] == str(replay_episodes) for dtype, shape in shapes)
+        (lengths if only_lengths else sized).append(f"{m.group(2)} {m.group(1)}")
+    return {"buffer_sized_collectives": sized, "length_gathers": lengths, "all_reduces": found.get("all-reduce", 0),
+            "collectives": found}
 
 
 if __name__ == "__main__":
