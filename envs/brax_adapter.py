@@ -15,7 +15,7 @@ with brax's wrappers (``action_size`` is then the number of actions).
 
 from __future__ import annotations
 
-import math
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -62,11 +62,11 @@ class BraxGoalEnv(brax_base.Env):
         # Brax wrappers keep their own keys (steps, truncation, first_*) in info.
         return new.replace(info=state.info)
 
-    @property
+    @functools.cached_property
     def observation_size(self) -> int:
-        """Length of :func:`flat_observation`, from the shapes of a traced reset (nothing runs)."""
-        obs = jax.eval_shape(lambda key: self.goal_env.reset(key).obs, jax.random.key(0))
-        return sum(math.prod(x.shape) for k, x in obs.items() if k not in ("achieved_goal",))
+        """Length of :func:`flat_observation`, from a traced reset (nothing runs; traced once)."""
+        flat = jax.eval_shape(lambda key: flat_observation(self.goal_env.reset(key).obs), jax.random.key(0))
+        return flat.shape[0]
 
     @property
     def action_size(self) -> int:
