@@ -366,9 +366,12 @@ SUCCESS_TARGET = 0.9
 
 def first_reaching(result: Dict[str, Any], target: float) -> Optional[Dict[str, float]]:
     """The first evaluation whose seed-mean success is >= ``target``: its env steps per seed and the
-    method's wall-clock then (compilation included), or None if none is."""
+    method's wall-clock then (compilation included), or None if none is.
+
+    Success rates are stored as float32 fractions of whole episodes (180 / 200 is 0.89999998), so
+    the comparison allows 1e-6: a rate equal to ``target`` reaches it."""
     mean = np.asarray(result["curves"]["eval_success_per_seed"], np.float64).mean(axis=0)
-    hits = np.flatnonzero(mean >= target)
+    hits = np.flatnonzero(mean >= target - 1e-6)
     if not hits.size:
         return None
     i = int(hits[0])

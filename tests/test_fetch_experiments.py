@@ -178,8 +178,13 @@ def test_first_reaching_and_success_at_episode():
     result = {"episodes": 40, "curves": {"eval_success_per_seed": [[0.1, 0.95, 1.0], [0.2, 0.85, 1.0]],
                                          "env_steps": [500, 1000, 1500], "wall_clock_s": [60.0, 70.0, 80.0],
                                          "train_success_per_seed": [[0, 0, 1, 1], [0, 1, 1, 1]]}}
-    assert fc.first_reaching(result, 0.9) == {"env_steps": 1500, "wall_clock_s": 80.0}
-    assert fc.first_reaching(result, 0.85) == {"env_steps": 1000, "wall_clock_s": 70.0}
+    # the seed mean 0.9 at 1000 steps reaches 0.9 (float sums give 0.8999999999999999)
+    assert fc.first_reaching(result, 0.9) == {"env_steps": 1000, "wall_clock_s": 70.0}
+    assert fc.first_reaching(result, 0.91) == {"env_steps": 1500, "wall_clock_s": 80.0}
+    # float32 storage of 180 / 200 episodes: 0.89999998 counts as 0.9
+    f32 = {"curves": {"eval_success_per_seed": [[float(np.float32(0.5)), float(np.float32(180 / 200))]],
+                      "env_steps": [500, 1000], "wall_clock_s": [60.0, 70.0]}}
+    assert fc.first_reaching(f32, 0.9) == {"env_steps": 1000, "wall_clock_s": 70.0}
     assert fc.first_reaching(result, 1.01) is None
     # 10 episodes per iteration: episode 20 -> the mean of iterations 0-1 over the last 50 episodes (all of them)
     assert fc.success_at_episode(result, 20) == pytest.approx(0.25)
