@@ -146,3 +146,14 @@ def test_mp4_and_gif_writers_round_trip(tmp_path):
     assert np.abs(back.astype(int) - video.astype(int)).mean() < 20
     gif_back = np.stack(imageio.mimread(gif))[..., :3]
     assert gif_back.shape == video.shape
+
+
+def test_missing_renderer_says_why(monkeypatch):
+    """MuJoCo without an OpenGL backend has no ``Renderer``: a RuntimeError names MUJOCO_GL."""
+    import mujoco
+    from envs.fetch import render as fetch_render
+    assert fetch_render.renderer_class() is mujoco.Renderer
+    monkeypatch.delattr(mujoco, "Renderer")
+    monkeypatch.setenv("MUJOCO_GL", "egl")
+    with pytest.raises(RuntimeError, match="MUJOCO_GL=egl"):
+        fetch_render.renderer_class()
