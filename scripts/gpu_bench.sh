@@ -228,14 +228,19 @@ JOBS
       python3 -m benchmarks.merge_results "$out/fetch_ls4.json" /tmp/par/*.json
       tar czf "$out/fetch_ls4_logs.tgz" -C /tmp/par . ;;
     fetch_race)
-      # FetchPush PEHID runs side by side on the one GPU, one per FETCH_RUNS line "name|options"
-      # (each to the end or FETCH_LIMIT): each run's wall-clock is an upper bound on its solo one
-      # (they share the GPU and the CPU cores), so a time to 0.9 seen here holds alone too.
+      # Fetch runs side by side on the one GPU, one per FETCH_RUNS line "name|options" (each to the
+      # end or FETCH_LIMIT; FETCH_TASK, FETCH_METHODS, FETCH_SEEDS as fetch_train's, default FetchPush
+      # PEHID, one seed): each run's wall-clock is an upper bound on its solo one (they share the GPU
+      # and the CPU cores), so a time to 0.9 seen here holds alone too. E.g. the paper preset's replay
+      # ratio (97 sampled per collected transition; baselines' HER ~102) against the 1,024-env layout's 64:
+      #   FETCH_RUNS="r64|--num-envs 1024 --updates-per-iteration 800 --batch-size 4096 ...
+      #   r97|--num-envs 1024 --updates-per-iteration 1024 --batch-size 4864 ..."
       mkdir -p /tmp/fetch_race
       while IFS='|' read -r name opts; do
         [ -z "$name" ] && continue
-        ( timeout -k 20 "${FETCH_LIMIT:-540}" python3 -m experiments.fetch_push --preset paper --methods PEHID \
-            --seeds 1 $opts --checkpoint-every 1000 --overwrite true --out "/tmp/fetch_race/$name" 2>&1 \
+        ( XLA_PYTHON_CLIENT_PREALLOCATE=false timeout -k 20 "${FETCH_LIMIT:-540}" python3 -m "experiments.fetch_${FETCH_TASK:-push}" \
+            --preset paper --methods "${FETCH_METHODS:-PEHID}" \
+            --seeds "${FETCH_SEEDS:-1}" $opts --checkpoint-every 1000 --overwrite true --out "/tmp/fetch_race/$name" 2>&1 \
             | grep --line-buffered -v -i -E "warning|warp" > "$out/$name.log"; echo "rc=${PIPESTATUS[0]}" >> "$out/$name.log" ) &
       done <<< "${FETCH_RUNS:?name|options lines}"
       wait
