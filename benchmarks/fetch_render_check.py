@@ -4,18 +4,23 @@
 """
 
 import argparse
+import sys
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 import envs
+from experiments.render import gl_problem
 
 
 def main():
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--out", default="fetch_frames.png")
     args = p.parse_args()
+    problem = gl_problem()  # why an offscreen renderer cannot start here (e.g. no libEGL), before any env is built
+    if problem:
+        sys.exit(f"fetch_render_check: {problem}")
     rows = []
     for task in ["FetchPush", "FetchSlide"]:
         env = envs.make(task)
