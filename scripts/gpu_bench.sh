@@ -3,7 +3,7 @@
 # part cannot cost the others; every result is JSON under $OUT (the device returns <= 8 files).
 #   bash scripts/gpu_bench.sh gridworld_env gridworld_train fetch_speed fetch_parity
 # Needs the carried .whl/ (mujoco, mujoco-mjx, ...) and .assets/ (gymnasium-robotics Fetch
-# assets) for the fetch parts.
+# assets) for the fetch parts: `bash scripts/device_carry.sh` builds both.
 set -u
 export PYTHONUNBUFFERED=1
 out="${OUT:-/tmp/out}"
@@ -45,10 +45,13 @@ par() {
 # (FETCH_OPTS overrides it; kept so their figures stay comparable), and the same options as the
 # "k=v;..." of benchmarks.fetch_train_speed.
 FETCH_DEFAULT_OPTS="--num-envs 256 --steps 1280000 --eval-every 10 --updates-per-iteration 200 --batch-size 4096 --test-fraction 0.25"
-# fetch_train's default: the wall-clock layout, 1,024 envs x 800 gradient steps per iteration (the
-# same gradient steps per env step; PEHID FetchPush 0.9 in 312 s on one H100, experiments/README.md)
-# at Table 1's budget (1.28M, the first multiple of an iteration's 51.2k env steps above 1.25M).
-FETCH_TRAIN_OPTS="--num-envs 1024 --steps 1280000 --eval-every 5 --updates-per-iteration 800 --batch-size 4096 --test-fraction 0.25 --compile-apart true"
+# fetch_train's default: 1,024 envs x 1,024 gradient steps of batch 4,864 per iteration, the replay
+# ratio of OpenAI baselines' HER (97 sampled per collected transition; 25.6k steps of 4,864 over the
+# run) at Table 1's budget (1.28M, the first multiple of an iteration's 51.2k env steps above 1.25M).
+# The ratio 64 (800 steps of 4,096) gave half of DDPG+HER's FetchSlide success at the same wall-clock
+# (0.22 against 0.47, 3 seeds; experiments/README.md, session 34); PEHID FetchPush's 0.9 in 312-341 s
+# on one H100 was measured with it.
+FETCH_TRAIN_OPTS="--num-envs 1024 --steps 1280000 --eval-every 5 --updates-per-iteration 1024 --batch-size 4864 --test-fraction 0.25 --compile-apart true"
 fetch_kv() {
   python3 -c "
 import ast, sys
@@ -231,10 +234,13 @@ JOBS
       # Fetch runs side by side on the one GPU, one per FETCH_RUNS line "name|options" (each to the
       # end or FETCH_LIMIT; FETCH_TASK, FETCH_METHODS, FETCH_SEEDS as fetch_train's, default FetchPush
       # PEHID, one seed): each run's wall-clock is an upper bound on its solo one (they share the GPU
-      # and the CPU cores), so a time to 0.9 seen here holds alone too. E.g. the paper preset's replay
-      # ratio (97 sampled per collected transition; baselines' HER ~102) against the 1,024-env layout's 64:
+      # and the CPU cores), so a time to 0.9 seen here holds alone too. A name's "--methods X" in its
+      # options overrides FETCH_METHODS (the last flag wins). E.g. two replay ratios (97 sampled per
+      # collected transition, baselines' HER and fetch_train's default, against 64):
       #   FETCH_RUNS="r64|--num-envs 1024 --updates-per-iteration 800 --batch-size 4096 ...
       #   r97|--num-envs 1024 --updates-per-iteration 1024 --batch-size 4864 ..."
+      # Two cold compiles at once take about twice a solo one (session 34): both runs then need
+      # more than a call's 600 s at 3 seeds.
       mkdir -p /tmp/fetch_race
       while IFS='|' read -r name opts; do
         [ -z "$name" ] && continue

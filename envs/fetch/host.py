@@ -60,6 +60,20 @@ class HostFetch:
             self.kin_qpos = d.qpos.copy()
         return self.obs()
 
+    def snapshot(self) -> tuple:
+        """Everything the next ``step`` reads (MuJoCo's integration state, the stale kinematics of
+        PickAndPlace, the goal): ``restore`` of it continues the episode exactly."""
+        state = np.empty(mujoco.mj_stateSize(self.m, mujoco.mjtState.mjSTATE_INTEGRATION))
+        mujoco.mj_getState(self.m, self.d, state, mujoco.mjtState.mjSTATE_INTEGRATION)
+        return state, self.kin_qpos.copy(), self.goal.copy()
+
+    def restore(self, snapshot: tuple) -> np.ndarray:
+        state, kin_qpos, goal = snapshot
+        mujoco.mj_setState(self.m, self.d, state, mujoco.mjtState.mjSTATE_INTEGRATION)
+        mujoco.mj_forward(self.m, self.d)
+        self.kin_qpos, self.goal = kin_qpos.copy(), goal.copy()
+        return self.obs()
+
     def _kinematics(self, qpos) -> mujoco.MjData:
         k = self.kin
         k.qpos[:] = qpos
