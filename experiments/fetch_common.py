@@ -10,7 +10,9 @@ and summarises all of them alike.
 Budget.  ``--steps`` is the env steps per seed; an iteration collects ``--num-envs``
 whole episodes of 50 steps, so ``num_iterations = steps / (num_envs * 50)`` (which must
 be a whole multiple of ``--eval-every``).  Defaults: ``--preset quick`` on a CPU-only
-JAX backend (a few envs, a budget of minutes), ``--preset paper`` on a GPU.
+JAX backend (a few envs, a budget of minutes); on a GPU ``--preset gpu`` for the Table-1 tasks
+(:data:`GPU_TABLE1`: the measured layout, 1,024 envs per iteration) and ``--preset paper`` for
+FetchReach.  The Table-1 tasks' ``paper`` preset keeps baselines' 40 envs per iteration.
 
 CPU.  XLA's CPU compiler takes tens of minutes on a *vmapped* MJX step (envs/fetch/README.md,
 "CPU notes") while the unbatched step compiles in under a minute.  ``--batching
@@ -344,9 +346,14 @@ def _k(n: int) -> str:
     return f"{n / 1e6:.2f}M" if n >= 1e6 else f"{n / 1e3:.1f}k"
 
 
+def default_preset(presets: Mapping[str, Mapping[str, Any]], backend: str) -> str:
+    """'quick' on a CPU; elsewhere 'gpu' where the experiment has one, else 'paper'."""
+    return "quick" if backend == "cpu" else ("gpu" if "gpu" in presets else "paper")
+
+
 def presets_for_backend(presets: Mapping[str, Mapping[str, Any]], backend: str) -> Dict[str, Mapping[str, Any]]:
-    """The presets with the backend's default first: 'quick' on a CPU, 'paper' elsewhere."""
-    first = "quick" if backend == "cpu" else "paper"
+    """The presets with the backend's default (:func:`default_preset`) first."""
+    first = default_preset(presets, backend)
     return {first: presets[first], **{k: v for k, v in presets.items() if k != first}}
 
 
@@ -395,8 +402,8 @@ def main(task: str, experiment: str, methods: Mapping[str, Method], figure_keys:
     """
     common.join_processes()  # several processes of one run (JAX_COORDINATOR_ADDRESS ...); else nothing
     backend = jax.default_backend()
-    description = (doc + f"\nDefault preset: 'quick' on a CPU-only JAX backend, 'paper' on a GPU "
-                         f"(chosen by jax.default_backend(); here: {backend}).\n")
+    description = (doc + f"\nDefault preset: 'quick' on a CPU-only JAX backend, '{default_preset(presets, 'gpu')}' "
+                         f"on a GPU (chosen by jax.default_backend(); here: {backend}).\n")
 
     @dataclasses.dataclass(frozen=True)
     class Options(config_class):
@@ -485,10 +492,21 @@ def table1_main(task: str, experiment: str, argv: Optional[Sequence[str]], doc: 
                 quick: Mapping[str, Any]) -> dict:
     """A Table-1 task (Push, Slide, PickAndPlace): the methods, plots and presets they share."""
     presets = {"paper": dict(out=f"runs/{experiment}", methods="table1"),
+               "gpu": dict(out=f"runs/{experiment}-gpu", methods="table1", **GPU_TABLE1),
                "quick": dict(out=f"runs/{experiment}-quick", **quick)}
     return main(task, experiment, TABLE1_METHODS, {"table1": TABLE1}, figures_for(task, list(TABLE1_METHODS),
                 TABLE1_PAPER[task]), presets, TABLE1_PAPER[task], argv, doc)
 
+
+# The GPU preset of the Table-1 tasks (the default on a GPU): the paper's methods, seeds and replay ratio
+# in the layout of the measured Table 1 figures (experiments/README.md): 1,024 episodes per iteration and
+# seed, 1,024 gradient steps of batch 4,864 (97 sampled per collected transition, as baselines' HER; 800
+# of 4,096 halved DDPG+HER's FetchSlide success), 1.28M env steps (25 iterations, the first multiple of
+# 51.2k above 1.25M), an evaluation every 5 iterations, the Interaction TEST on a quarter of each k's
+# pairs (those that can pass first), the parts compiled apart.  The `paper` preset keeps baselines'
+# own layout (40 episodes per iteration, 625 iterations): the same ratio, ~25x more iterations.
+GPU_TABLE1 = dict(num_envs=1024, steps=1_280_000, eval_every=5, updates_per_iteration=1024, batch_size=4864,
+                  test_fraction=0.25, compile_apart=True)
 
 # The CPU-sized preset of the Table-1 tasks: PEHID (it runs every part of DDPG+HER too), 1 seed, 2 envs,
 # 1,000 env steps in 2 chunks.  Compiling dominates (minutes on 2 cores); each 100-episode evaluation

@@ -1,7 +1,8 @@
 """FetchPickAndPlace: the paper's Table 1 column (success after 1.25M env steps; DDPG, DDPG+HER, PPO, PEHID).
 
-    python -m experiments.fetch_pick_and_place                  # CPU: --preset quick; GPU: --preset paper
-    python -m experiments.fetch_pick_and_place --preset paper   # 1.25M env steps x 3 seeds
+    python -m experiments.fetch_pick_and_place                  # CPU: --preset quick; GPU: --preset gpu
+    python -m experiments.fetch_pick_and_place --preset gpu     # 1.28M env steps x 3 seeds, 1,024 envs
+    python -m experiments.fetch_pick_and_place --preset paper   # 1.25M x 3 seeds, baselines' 40 envs
 
 Methods (experiments/fetch_common.py: TABLE1_METHODS): DDPG, DDPG+HER, PPO, PEHID (PEHID with
 the Interaction TEST, k = 1..3, joint-trained with DDPG+HER), PEHID alone.  Success is

@@ -1,8 +1,9 @@
 """FetchPush: the paper's Table 1 column (success after 1.25M env steps; DDPG, DDPG+HER, PPO, PEHID).
 
-    python -m experiments.fetch_push                     # CPU: --preset quick (minutes); GPU: --preset paper
-    python -m experiments.fetch_push --preset paper      # 1.25M env steps x 3 seeds, the paper's four methods
-    python -m experiments.fetch_push --preset paper --methods PEHID --steps 5000000   # wall-clock to 0.9
+    python -m experiments.fetch_push                     # CPU: --preset quick (minutes); GPU: --preset gpu
+    python -m experiments.fetch_push --preset gpu        # 1.28M env steps x 3 seeds, the paper's four methods
+    python -m experiments.fetch_push --preset paper      # the same at baselines' 40 envs per iteration
+    python -m experiments.fetch_push --methods PEHID --seeds 1 --steps 2048000 --eval-every 2   # wall-clock to 0.9
 
 Methods (experiments/fetch_common.py: TABLE1_METHODS): DDPG, DDPG+HER, PPO, PEHID (PEHID with
 the Interaction TEST, k = 1..3, joint-trained with DDPG+HER), PEHID alone.  Success is

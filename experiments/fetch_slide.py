@@ -1,7 +1,8 @@
 """FetchSlide, the project's main job: the paper's Table 1 column (success after 1.25M env steps).
 
-    python -m experiments.fetch_slide                    # CPU: --preset quick (minutes); GPU: --preset paper
-    python -m experiments.fetch_slide --preset paper     # 1.25M env steps x 3 seeds: DDPG, DDPG+HER, PPO, PEHID
+    python -m experiments.fetch_slide                    # CPU: --preset quick (minutes); GPU: --preset gpu
+    python -m experiments.fetch_slide --preset gpu       # 1.28M env steps x 3 seeds: DDPG, DDPG+HER, PPO, PEHID
+    python -m experiments.fetch_slide --preset paper     # the same at baselines' 40 envs per iteration (1.25M)
 
 Methods (experiments/fetch_common.py: TABLE1_METHODS): DDPG, DDPG+HER, PPO, PEHID (PEHID with
 the Interaction TEST, k = 1..3, joint-trained with DDPG+HER), PEHID alone.  Success is

@@ -45,13 +45,6 @@ par() {
 # (FETCH_OPTS overrides it; kept so their figures stay comparable), and the same options as the
 # "k=v;..." of benchmarks.fetch_train_speed.
 FETCH_DEFAULT_OPTS="--num-envs 256 --steps 1280000 --eval-every 10 --updates-per-iteration 200 --batch-size 4096 --test-fraction 0.25"
-# fetch_train's default: 1,024 envs x 1,024 gradient steps of batch 4,864 per iteration, the replay
-# ratio of OpenAI baselines' HER (97 sampled per collected transition; 25.6k steps of 4,864 over the
-# run) at Table 1's budget (1.28M, the first multiple of an iteration's 51.2k env steps above 1.25M).
-# The ratio 64 (800 steps of 4,096) gave half of DDPG+HER's FetchSlide success at the same wall-clock
-# (0.22 against 0.47, 3 seeds; experiments/README.md, session 34); PEHID FetchPush's 0.9 in 312-341 s
-# on one H100 was measured with it.
-FETCH_TRAIN_OPTS="--num-envs 1024 --steps 1280000 --eval-every 5 --updates-per-iteration 1024 --batch-size 4864 --test-fraction 0.25 --compile-apart true"
 fetch_kv() {
   python3 -c "
 import ast, sys
@@ -148,14 +141,18 @@ gt_random|PCHID ground truth|--hid-epsilon 1.0}" bash "$0" gridworld_race ;;
       tar czf "$out/gridworld_race.tgz" --exclude=checkpoints -C /tmp gridworld_race ;;
     fetch_train|fetch_parts)
       # FetchPush PEHID (+DDPG+HER, joint): fetch_train runs it to the end (time to 0.9 in its
-      # summary); fetch_parts times each stage of an iteration (benchmarks/fetch_train_speed.py --stages).
-      # FETCH_OPTS: experiment options, e.g. "--num-envs 512 --steps 5120000 ..."; fetch_train also takes
-      # FETCH_TASK (push, slide, pick_and_place, reach), FETCH_METHODS and FETCH_SEEDS (a Table 1 cell).
+      # summary) with the experiment's gpu preset (1,024 envs x 1,024 gradient steps of 4,864 per
+      # iteration, baselines' replay ratio, 1.28M env steps; experiments.fetch_common.GPU_TABLE1; its
+      # ratio doubled DDPG+HER's FetchSlide success against 800 x 4,096, session 34; PEHID FetchPush's
+      # 0.9 in 312-341 s was measured with the latter); fetch_parts times each stage of an iteration
+      # (benchmarks/fetch_train_speed.py --stages). FETCH_OPTS: experiment options (fetch_train: on top
+      # of the preset, e.g. "--steps 2048000 --eval-every 2"); fetch_train also takes FETCH_TASK (push,
+      # slide, pick_and_place; reach has no gpu preset), FETCH_METHODS and FETCH_SEEDS (a Table 1 cell).
       opts="${FETCH_OPTS:-$FETCH_DEFAULT_OPTS}"
       if [ "$part" = fetch_train ]; then
-        opts="${FETCH_OPTS:-$FETCH_TRAIN_OPTS}"
+        opts="${FETCH_OPTS:-}"  # on top of the gpu preset (experiments.fetch_common.GPU_TABLE1)
         task="fetch_${FETCH_TASK:-push}"
-        lim "${FETCH_LIMIT:-540}" python3 -m "experiments.$task" --preset paper --methods "${FETCH_METHODS:-PEHID}" \
+        lim "${FETCH_LIMIT:-540}" python3 -m "experiments.$task" --preset gpu --methods "${FETCH_METHODS:-PEHID}" \
           --seeds "${FETCH_SEEDS:-1}" $opts --checkpoint-every 1000 --overwrite true --out "/tmp/$task"
         tar czf "$out/$task.tgz" --exclude=checkpoints -C /tmp "$task"
       else
@@ -231,7 +228,7 @@ JOBS
       python3 -m benchmarks.merge_results "$out/fetch_ls4.json" /tmp/par/*.json
       tar czf "$out/fetch_ls4_logs.tgz" -C /tmp/par . ;;
     fetch_race)
-      # Fetch runs side by side on the one GPU, one per FETCH_RUNS line "name|options" (each to the
+      # Fetch runs side by side on the one GPU, one per FETCH_RUNS line "name|options" on top of the gpu preset (each to the
       # end or FETCH_LIMIT; FETCH_TASK, FETCH_METHODS, FETCH_SEEDS as fetch_train's, default FetchPush
       # PEHID, one seed): each run's wall-clock is an upper bound on its solo one (they share the GPU
       # and the CPU cores), so a time to 0.9 seen here holds alone too. A name's "--methods X" in its
@@ -245,7 +242,7 @@ JOBS
       while IFS='|' read -r name opts; do
         [ -z "$name" ] && continue
         ( XLA_PYTHON_CLIENT_PREALLOCATE=false timeout -k 20 "${FETCH_LIMIT:-540}" python3 -m "experiments.fetch_${FETCH_TASK:-push}" \
-            --preset paper --methods "${FETCH_METHODS:-PEHID}" \
+            --preset gpu --methods "${FETCH_METHODS:-PEHID}" \
             --seeds "${FETCH_SEEDS:-1}" $opts --checkpoint-every 1000 --overwrite true --out "/tmp/fetch_race/$name" 2>&1 \
             | grep --line-buffered -v -i -E "warning|warp" > "$out/$name.log"; echo "rc=${PIPESTATUS[0]}" >> "$out/$name.log" ) &
       done <<< "${FETCH_RUNS:?name|options lines}"

@@ -28,7 +28,8 @@ def test_help_lists_every_option_and_the_backend_default(script, capsys):
     for f in dataclasses.fields(fc.FetchExperiment):
         if f.name != "preset":
             assert "--" + f.name.replace("_", "-") in out
-    assert "quick=" in out and "Default preset: 'quick' on a CPU-only JAX backend, 'paper' on a GPU" in out
+    gpu = "paper" if script is fetch_reach else "gpu"
+    assert "quick=" in out and f"Default preset: 'quick' on a CPU-only JAX backend, '{gpu}' on a GPU" in out
 
 
 @pytest.mark.parametrize("argv, word", [
@@ -75,13 +76,18 @@ def test_default_preset_follows_the_backend():
     presets = {"paper": {"steps": 1}, "quick": {"steps": 2}}
     assert list(fc.presets_for_backend(presets, "cpu")) == ["quick", "paper"]
     assert list(fc.presets_for_backend(presets, "gpu")) == ["paper", "quick"]
+    presets["gpu"] = {"steps": 3}  # the Table-1 tasks' GPU layout, where an experiment has one
+    assert list(fc.presets_for_backend(presets, "gpu")) == ["gpu", "paper", "quick"]
+    assert list(fc.presets_for_backend(presets, "cpu"))[0] == "quick"
 
 
-@pytest.mark.parametrize("preset", ["paper", "quick"])
-@pytest.mark.parametrize("table", [fc.TABLE1_METHODS, fc.REACH_METHODS], ids=["table1", "reach"])
+# FetchReach has no gpu preset (its paper preset is 50k env steps)
+@pytest.mark.parametrize("table, preset", [("table1", "paper"), ("table1", "gpu"), ("table1", "quick"),
+                                           ("reach", "paper"), ("reach", "quick")])
 def test_every_method_builds_a_valid_config_of_its_family(table, preset):
+    table = {"table1": fc.TABLE1_METHODS, "reach": fc.REACH_METHODS}[table]
     values = dict(fetch_reach.PRESETS[preset]) if table is fc.REACH_METHODS else (
-        {} if preset == "paper" else dict(fc.QUICK_TABLE1))
+        {"paper": {}, "gpu": fc.GPU_TABLE1, "quick": fc.QUICK_TABLE1}[preset])
     exp = (fetch_reach.ReachExperiment if table is fc.REACH_METHODS else fc.FetchExperiment)(**values)
     exp.validate()
     for name, method in table.items():
