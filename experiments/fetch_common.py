@@ -171,6 +171,8 @@ class FetchExperiment(common.PCHIDExperimentConfig):
     k_max: int = field(3, "largest k of the k-step HID pairs (PEHID: fixed; PCHID: the cap of K)")
     test_fraction: float = field(1.0, "share of each k's pairs the Interaction TEST rolls, those that can pass "
                                       "first (1 = all; on Fetch most pairs are trivial, so 0.25 is usually exact)")
+    effect_tolerance: float = field(0.0, "beyond the paper: keep a HID pair only if zeroing its action a_t moves "
+                                         "the object's end >= this many metres (hid.action_effect_test; 0 = off)")
     hid_sampling: str = field("items", "PCHID's buffers B_1..B_K: 'items' samples their union uniformly, "
                                        "'slots' each B_k equally often (PEHID has one buffer)")
     hid_weight: float = field(1.0, "weight of the HID loss in the joint methods")
@@ -196,6 +198,8 @@ class FetchExperiment(common.PCHIDExperimentConfig):
             raise ValueError(f"--eval-episodes must be >= 100 (Plappert et al.), got {self.eval_episodes}")
         if not 0.0 < self.test_fraction <= 1.0:
             raise ValueError(f"--test-fraction must be in (0, 1], got {self.test_fraction}")
+        if not self.effect_tolerance >= 0:
+            raise ValueError(f"--effect-tolerance must be >= 0 (0 = off), got {self.effect_tolerance}")
         if self.hid_sampling not in replay.SLOT_SAMPLING:
             raise ValueError(f"--hid-sampling must be one of {replay.SLOT_SAMPLING}, got {self.hid_sampling!r}")
         if self.hid_weight < 0:
@@ -236,6 +240,7 @@ def method_config(method: Method, exp: FetchExperiment) -> Any:
     values.update(method.overrides)
     if values.get("hid", "none") != "none":
         values.update(k_max=exp.k_max, test_fraction=exp.test_fraction, hid_sampling=exp.hid_sampling,
+                      effect_tolerance=exp.effect_tolerance,
                       **exp.curriculum())
         if values.get("rl") != "none" and values.get("combine", "joint") == "joint":
             values["hid_weight"] = exp.hid_weight

@@ -15,7 +15,10 @@ A TEST decides whether the pair really *needs* k steps (the paper's TEST(k, s_t,
   BitFlip Hamming distance).
 * ``one_step``: keep k = 1 only (the plain 1-step HID baseline).
 
-Every TEST also rejects a pair whose goal s_t already achieves (0 steps).
+Every TEST also rejects a pair whose goal s_t already achieves (0 steps).  Beyond the paper,
+for continuous actions, :func:`action_effect_test` can be required on top of any TEST: the pair
+keeps only if replacing a_t by the zero action moves the end of its k steps away from g' (its
+label caused the goal; on FetchSlide a gliding puck's pairs mostly did not).
 """
 
 from __future__ import annotations
@@ -77,6 +80,11 @@ class MethodFlags:
             bad("her_prob", f"needs {her_needs}")
         if self.hid_sampling not in replay.SLOT_SAMPLING:
             bad("hid_sampling", f"must be one of {replay.SLOT_SAMPLING}")
+        tolerance = getattr(self, "effect_tolerance", 0.0)  # the continuous trainers' (action_effect_test)
+        if not (isinstance(tolerance, (int, float)) and math.isfinite(tolerance) and tolerance >= 0):
+            bad("effect_tolerance", "must be a finite number >= 0 (0 = off)")
+        if tolerance > 0 and not self.uses_hid:
+            bad("effect_tolerance", "filters HID pairs: it needs hid != 'none'")
 
     def checked_action_space(self, env: GoalEnv, space_type: type, trainer: str):
         """Validate the config against ``env`` for ``make_train`` of ``trainer``; the action space.
@@ -222,6 +230,49 @@ def untested_pairs(cands: Candidates, k_max: int, fraction: float) -> jax.Array:
     rows = cands.k.shape[0] // k_max
     need = (cands.valid & ~cands.trivial).reshape(rows, k_max)[:, 1:]
     return jnp.sum(jnp.maximum(jnp.sum(need, axis=0) - _test_budget(rows, fraction), 0)).astype(jnp.float32)
+
+
+def action_effect_test(env: GoalEnv, key: jax.Array, cands: Candidates, episodes: Episodes, k_max: int,
+                       tolerance: float, fraction: float = 1.0, among: Optional[jax.Array] = None) -> jax.Array:
+    """Keep a pair only if its label a_t made a difference to its goal: from a restored s_t, the
+    zero action instead of a_t, then a_{t+1..t+k-1} as taken, must end at least ``tolerance``
+    (goal-space distance) from g' = m(s_{t+k}).
+
+    Beyond the paper, for continuous actions (zero = no command).  A TEST says whether g' needs
+    k steps, not whether a_t brought it: on FetchSlide the puck glides on after a strike whatever
+    the arm does, and most non-trivial pairs' labels are exploration noise
+    (``benchmarks/fetch_pair_probe.py``).  ``cands`` in :func:`make_candidates`' layout for
+    ``episodes``.  ``among``: the pairs to test (default: the valid, non-trivial ones; a TEST's
+    accepted ones to spend no rollout on pairs it rejected); each is rolled while ``ceil(fraction *
+    E * T) * k_max`` of them fit, at random among them beyond; the unrolled ones are rejected.  One
+    traced rollout of ``k_max`` steps (a pair's end is its step k)."""
+    e, t_len = episodes.action.shape[:2]
+    n = cands.k.shape[0]
+    if n != e * t_len * k_max:
+        raise ValueError(f"action_effect_test: {n} candidates are not the {e} x {t_len} x {k_max} of make_candidates")
+    if tolerance <= 0:
+        raise ValueError(f"action_effect_test: tolerance must be > 0, got {tolerance!r}")
+    if jnp.issubdtype(episodes.action.dtype, jnp.integer):
+        raise ValueError("action_effect_test: needs continuous actions (zero = no command), got integer actions")
+    usable = cands.valid & ~cands.trivial if among is None else among
+    budget = min(n, _test_budget(e * t_len, fraction) * k_max)
+    if budget == n:
+        pick = jnp.arange(n)
+    else:  # the pairs to test first, in random order
+        _, pick = jax.lax.top_k(usable + 0.5 * jax.random.uniform(key, (n,)), budget)
+    episode, t = pick // (t_len * k_max), (pick // k_max) % t_len
+    states = jax.vmap(env.restore)(jax.tree.map(lambda x: x[pick], cands.sim), cands.goal[pick])
+    step_t = jnp.minimum(t[:, None] + jnp.arange(k_max)[None], t_len - 1)  # (B, k_max): a_t .. a_{t+k_max-1}
+    actions = episodes.action[episode[:, None], step_t].at[:, 0].set(0.0)
+
+    def step(state, action):
+        state = jax.vmap(env.step)(state, action)
+        return state, state.obs["achieved_goal"]
+
+    _, achieved = jax.lax.scan(step, states, jnp.swapaxes(actions, 0, 1))  # (k_max, B, G)
+    end = achieved[cands.k[pick] - 1, jnp.arange(pick.shape[0])]
+    moved = jnp.linalg.norm(end - cands.goal[pick], axis=-1) >= tolerance
+    return jnp.zeros(n, bool).at[pick].set(usable[pick] & moved)
 
 
 def ground_truth_test(env: GoalEnv, cands: Candidates) -> jax.Array:
@@ -396,12 +447,15 @@ def relabel_test_store(env: GoalEnv, buffer: replay.ItemBuffer, episodes: Episod
                        key: jax.Array, *, test: str, k_max: int, slot_per_k: bool,
                        greedy: Optional[Policy] = None, params: Any = None, test_fraction: float = 1.0,
                        novelty: Optional[Callable[[Dict[str, jax.Array], jax.Array], jax.Array]] = None,
-                       rnd_threshold: float = 0.0) -> Tuple[replay.ItemBuffer, Dict[str, jax.Array]]:
+                       rnd_threshold: float = 0.0, effect_tolerance: float = 0.0
+                       ) -> Tuple[replay.ItemBuffer, Dict[str, jax.Array]]:
     """One iteration's HID data, as every trainer makes it: the k-step candidates of ``episodes``
     (k <= ``k_active``), ``test`` on them, the accepted ones into ``buffer`` (:func:`store_accepted`).
 
     ``greedy`` / ``params``: the policy the Interaction TEST rolls; ``novelty(obs, k)``: the RND TEST's
     per-row relative novelty of candidate observations (:func:`rnd_relative_novelty` with its nets bound).
+    ``effect_tolerance`` > 0 also requires :func:`action_effect_test` (continuous actions; the
+    pairs it removes from those the TEST passed are reported as ``effect_rejected``).
     """
     cands = make_candidates(env, episodes, k_max, k_active)
     if test == "interaction":
@@ -418,8 +472,17 @@ def relabel_test_store(env: GoalEnv, buffer: replay.ItemBuffer, episodes: Episod
         passed = one_step_test(cands)
     else:
         raise ValueError(f"relabel_test_store: unknown test {test!r}, expected one of {TESTS}")
-    return store_accepted(env, buffer, cands, passed, k_max, slot_per_k,
-                          tested_fraction=test_fraction if test == "interaction" else None)
+    effect_metrics = {}
+    if effect_tolerance > 0:
+        # a key of its own, folded in so that the TEST's draws stay those of a run without it
+        among = cands.valid & ~cands.trivial & passed
+        effect = action_effect_test(env, jax.random.fold_in(key, 1), cands, episodes, k_max, effect_tolerance,
+                                    test_fraction, among=among)
+        effect_metrics["effect_rejected"] = jnp.sum(among & ~effect).astype(jnp.float32)
+        passed = effect
+    buffer, metrics = store_accepted(env, buffer, cands, passed, k_max, slot_per_k,
+                                     tested_fraction=test_fraction if test == "interaction" else None)
+    return buffer, {**metrics, **effect_metrics}
 
 
 # --------------------------------------------------------------------------- PCHID's K

@@ -111,6 +111,7 @@ class PPOConfig(MethodFlags):
     hid: str = "none"
     test: str = "interaction"
     test_fraction: float = 1.0  # Interaction TEST: share of each k's pairs rolled (hid.interaction_test)
+    effect_tolerance: float = 0.0  # > 0: keep a pair only if a_t moved its end >= this (hid.action_effect_test)
     k_max: int = 1
     combine: str = "joint"
     hid_weight: float = 1.0  # joint: scales the HID step; average: weight w of the HID action
@@ -372,7 +373,8 @@ def make_train(env: GoalEnv, config: PPOConfig, eval_key: Optional[jax.Array] = 
     def relabel_and_test(runner: Runner, episodes, key):
         return hidlib.relabel_test_store(env, runner.hid_buffer, episodes, runner.schedule.k, key, test=c.test,
                                          k_max=c.k_max, slot_per_k=pchid, greedy=hid_policy,
-                                         params=bundle_of(runner), test_fraction=c.test_fraction)
+                                         params=bundle_of(runner), test_fraction=c.test_fraction,
+                                         effect_tolerance=c.effect_tolerance)
 
     # ---------------------------------------------------------------- the PPO batch
     def ppo_batch(runner: Runner, episodes, key) -> Dict[str, jax.Array]:

@@ -24,6 +24,9 @@ METHODS = {  # name -> (config, iterations)
     "DDPG+HER": (HER, 200),
     "PEHID-3 interaction": (dict(rl="none", hid="pehid", k_max=3, test="interaction"), 100),
     "PEHID-3 ground truth": (dict(rl="none", hid="pehid", k_max=3, test="ground_truth"), 100),
+    # beyond the paper: the pairs also need an effect of a_t (a move of the point under 2 cm has none)
+    "PEHID-3 interaction effect": (dict(rl="none", hid="pehid", k_max=3, test="interaction",
+                                        effect_tolerance=0.02), 100),
     "PCHID-3 interaction": (dict(rl="none", hid="pchid", k_max=3, test="interaction", k_growth_window=20), 100),
     "HER+PEHID joint": (dict(HER, hid="pehid", k_max=3, combine="joint", hid_weight=0.1), 200),
     "HER+PEHID average": (dict(HER, hid="pehid", k_max=3, combine="average", hid_weight=0.5), 200),
@@ -198,6 +201,10 @@ def test_method_solves_point_reach(point, name):
     if "interaction" in name:  # the TEST is checked against PointReach's exact steps_to
         last_chunk = {k: v[0, -1] for k, v in metrics["train"].items()}
         assert hidlib.pooled_test_quality(last_chunk)["test_accuracy"] > 0.5
+    if "effect" in name:  # every point move is the action's own: few of the TEST's pairs lack an effect
+        rejected = float(np.sum(metrics["train"]["effect_rejected"][0]))
+        accepted = float(np.sum(metrics["train"]["accepted_per_k"][0]))
+        assert 0 < accepted and rejected < 0.1 * accepted, (rejected, accepted)
 
 
 def test_ddpg_without_her_stays_low(point):

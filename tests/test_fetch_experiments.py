@@ -103,6 +103,11 @@ def test_method_choices():
     pehid = fc.method_config(fc.TABLE1_METHODS["PEHID"], fc.FetchExperiment())
     assert (pehid.rl, pehid.her_prob, pehid.hid, pehid.test, pehid.k_max, pehid.combine) == \
         ("ddpg", 0.8, "pehid", "interaction", 3, "joint")
+    filtered = fc.FetchExperiment(effect_tolerance=0.01)
+    assert fc.method_config(fc.TABLE1_METHODS["PEHID"], filtered).effect_tolerance == 0.01
+    assert fc.method_config(fc.TABLE1_METHODS["DDPG+HER"], filtered).effect_tolerance == 0.0  # no HID pairs
+    with pytest.raises(ValueError, match="--effect-tolerance"):
+        fc.FetchExperiment(effect_tolerance=-1.0).validate()
     assert fc.FetchExperiment().iterations == 625  # 1.25M / (40 x 50): baselines' ~658 cycles of 38 episodes
     alone = fc.method_config(fc.TABLE1_METHODS["PEHID alone"], fc.FetchExperiment(k_max=5))
     assert (alone.rl, alone.k_max, alone.her_prob) == ("none", 5, 0.0)

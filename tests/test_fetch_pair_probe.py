@@ -70,3 +70,27 @@ def test_cli_writes_what_it_returns_and_rejects_bad_options(tmp_path):
     for bad in (["--episodes", "0"], ["--episodes", "201"], ["--k-max", "0"]):
         with pytest.raises(SystemExit):
             probe.main(bad)
+
+
+def test_the_action_effect_test_on_mjx_slide_rejects_the_gliding_pairs():
+    """hid.action_effect_test on the MJX env agrees with the probe's picture on C: after the strike
+    (zero actions from t = 8) no pair keeps, pairs of the strike steps do."""
+    import jax
+    import jax.numpy as jnp
+
+    from experiments import fetch_common
+    from hid_jax import hid as hidlib
+    from tests.test_hid_core import _roll_actions
+
+    f = np.load(probe.FIXTURES / "FetchSlide.npz")
+    g0 = f["init_gripper_xpos"]
+    xy, goal = g0[:2] + [f["strike_offsets"][0], 0.0], g0 + [0.6, 0.0, 0.0]
+    env = fetch_common.make_env("FetchSlide")  # unbatched physics under lax.map on a CPU
+    start = env.reset_to(jnp.asarray(xy, jnp.float32), jnp.asarray(goal, jnp.float32))
+    actions = np.stack([scripted.strike(np, None, goal, t) for t in range(14)]).astype(np.float32)
+    eps = _roll_actions(env, jax.tree.map(lambda x: x[None], start), actions)
+    cands = hidlib.make_candidates(env, eps, 3, 3)
+    keep = jax.jit(lambda c, e: hidlib.action_effect_test(env, jax.random.key(0), c, e, 3, probe.NO_EFFECT))(cands, eps)
+    keep, usable = np.asarray(keep).reshape(14, 3), np.asarray(cands.valid & ~cands.trivial).reshape(14, 3)
+    assert usable[8:].sum() >= 6, usable  # the puck glides >= 5 cm within k steps after the strike
+    assert not keep[8:].any() and keep[5:8].any() and not (keep & ~usable).any()

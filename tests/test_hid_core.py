@@ -25,10 +25,11 @@ def open_room(env, position, goal):
 
 
 def _roll_actions(env, state, actions):
-    """Roll a fixed action sequence from a batch of one start state; returns Episodes."""
+    """Roll a fixed action sequence (integers: discrete; floats: continuous) from a batch of one
+    start state; returns Episodes."""
     from hid_jax.rollout import Episodes
 
-    actions = jnp.asarray(actions, jnp.int32)
+    actions = jnp.asarray(actions)
 
     def step(s, a):
         nxt = jax.vmap(env.step)(s, a[None])
@@ -212,6 +213,69 @@ def test_interaction_budget_tests_the_pairs_that_can_pass_first(grid):
     assert float(hidlib.untested_pairs(cands, k_max, small)) == float(np.maximum(need - 10, 0).sum())
     with pytest.raises(ValueError, match="fraction"):
         hidlib.interaction_test(grid, hashed_policy, None, jax.random.key(9), cands, k_max, 0.0)
+
+
+def point_path():
+    """PointReach from (0, 0): moves of 0.2, 0, 0.1, 0.08 (up), 0, 0; inside the box, so zeroing a_t
+    moves the end of every later step by exactly a_t's own move."""
+    from envs.point import PointSim
+
+    env = envs.make("PointReach", episode_length=6)
+    start = env.restore(PointSim(pos=jnp.zeros(2), goal=jnp.array([0.9, 0.9])))
+    actions = [[1.0, 0.0], [0.0, 0.0], [0.5, 0.0], [0.0, 0.4], [0.0, 0.0], [0.0, 0.0]]
+    return env, _roll_actions(env, jax.tree.map(lambda x: x[None], start), actions)
+
+
+def test_action_effect_test_keeps_the_pairs_whose_action_moved_the_goal():
+    env, eps = point_path()
+    cands = hidlib.make_candidates(env, eps, 2, 2)
+    effect = lambda tol, fraction=1.0: np.asarray(hidlib.action_effect_test(
+        env, jax.random.key(0), cands, eps, 2, tol, fraction)).reshape(6, 2)  # (t, k)
+    # usable (non-trivial, valid): k = 1 at t = 0, 2, 3; k = 2 at t = 0, 1, 2, 3.  (t = 1, k = 2) reaches
+    # g' by a_2 alone (a_1 = 0): no effect.  a_3's move (0.08) is under a tolerance of 0.09.
+    np.testing.assert_array_equal(effect(0.05).T, [[1, 0, 1, 1, 0, 0], [1, 0, 1, 1, 0, 0]])
+    np.testing.assert_array_equal(effect(0.09).T, [[1, 0, 1, 0, 0, 0], [1, 0, 1, 0, 0, 0]])
+    # a budget of ceil(1/6 * 6) * 2 = 2 rolled pairs: two of the six kept ones, the rest rejected
+    small = effect(0.05, fraction=1 / 6)
+    assert small.sum() == 2 and (small <= effect(0.05)).all()
+    # ``among``: only those pairs are tested (here the k = 2 ones)
+    k2 = np.asarray(cands.k == 2)
+    only_k2 = hidlib.action_effect_test(env, jax.random.key(0), cands, eps, 2, 0.05, among=k2 & ~cands.trivial)
+    np.testing.assert_array_equal(np.asarray(only_k2).reshape(6, 2), effect(0.05) * np.array([0, 1]))
+    with pytest.raises(ValueError, match="tolerance must be > 0"):
+        hidlib.action_effect_test(env, jax.random.key(0), cands, eps, 2, 0.0)
+    with pytest.raises(ValueError, match="needs continuous actions"):
+        hidlib.action_effect_test(env, jax.random.key(0), cands, eps.replace(action=eps.action.astype(jnp.int32)), 2,
+                                  0.05)
+    with pytest.raises(ValueError, match="not the 1 x 6 x 3"):
+        hidlib.action_effect_test(env, jax.random.key(0), cands, eps, 3, 0.05)
+
+
+def test_relabel_test_store_with_the_action_effect_test():
+    env, eps = point_path()
+    buf0 = replay.item_buffer_init(hidlib.hid_item_shapes(env, eps), num_slots=1, capacity=16)
+    store = lambda **kw: hidlib.relabel_test_store(env, buf0, eps, jnp.int32(2), jax.random.key(0), test="one_step",
+                                                   k_max=2, slot_per_k=False, **kw)
+    plain_buf, plain = store()
+    assert "effect_rejected" not in plain
+    np.testing.assert_array_equal(np.asarray(plain["accepted_per_k"]), [3, 0])
+    buf, metrics = store(effect_tolerance=0.09)
+    np.testing.assert_array_equal(np.asarray(metrics["accepted_per_k"]), [2, 0])
+    assert float(metrics["effect_rejected"]) == 1.0 and int(buf.size[0]) == 2
+    # the kept items are those of t = 0 and t = 2, with their own actions as labels
+    np.testing.assert_allclose(np.asarray(buf.data["action"][0, :2]), [[1.0, 0.0], [0.5, 0.0]])
+
+
+def test_effect_tolerance_is_validated():
+    from hid_jax.continuous import ContinuousConfig
+    from hid_jax.ppo import PPOConfig
+
+    for cls in (ContinuousConfig, PPOConfig):
+        with pytest.raises(ValueError, match="effect_tolerance must be a finite number >= 0"):
+            cls(hid="pehid", k_max=2, effect_tolerance=-0.01).validate()
+        with pytest.raises(ValueError, match="needs hid"):
+            cls(effect_tolerance=0.01).validate()
+        cls(hid="pehid", k_max=2, effect_tolerance=0.01).validate()
 
 
 def test_interaction_rejects_candidates_not_in_rows_of_k_max(grid):
