@@ -228,12 +228,13 @@ JOBS
       python3 -m benchmarks.merge_results "$out/fetch_ls4.json" /tmp/par/*.json
       tar czf "$out/fetch_ls4_logs.tgz" -C /tmp/par . ;;
     fetch_race)
-      # Fetch runs side by side on the one GPU, one per FETCH_RUNS line "name|options" on top of the gpu preset (each to the
-      # end or FETCH_LIMIT; FETCH_TASK, FETCH_METHODS, FETCH_SEEDS as fetch_train's, default FetchPush
-      # PEHID, one seed): each run's wall-clock is an upper bound on its solo one (they share the GPU
-      # and the CPU cores), so a time to 0.9 seen here holds alone too. A name's "--methods X" in its
-      # options overrides FETCH_METHODS (the last flag wins). E.g. two replay ratios (97 sampled per
-      # collected transition, baselines' HER and fetch_train's default, against 64):
+      # Fetch runs side by side on the one GPU, one per FETCH_RUNS line "name|options" (options on top
+      # of the gpu preset; each to the end or FETCH_LIMIT; FETCH_TASK, FETCH_METHODS, FETCH_SEEDS as
+      # fetch_train's, default FetchPush PEHID, one seed): each run's wall-clock is an upper bound on its
+      # solo one (they share the GPU and the CPU cores), so a time to 0.9 seen here holds alone too. A
+      # line's "--methods X" overrides FETCH_METHODS (the last flag wins); "--vmap-methods true
+      # --methods DDPG,DDPG+HER" trains both as one program. E.g. two replay ratios (97 sampled per
+      # collected transition, baselines' HER and the gpu preset's, against 64):
       #   FETCH_RUNS="r64|--num-envs 1024 --updates-per-iteration 800 --batch-size 4096 ...
       #   r97|--num-envs 1024 --updates-per-iteration 1024 --batch-size 4864 ..."
       # Two cold compiles at once take about twice a solo one (session 34): both runs then need
