@@ -10,8 +10,10 @@ achieved without a_t (within the tasks' 0.05: a_t was not needed), the share whe
 point by less than 1 cm (a_t had no effect: on Slide the puck glides on after a strike, a block
 moved by earlier contact), and the mean of |m'(s_{t+k}) - g'| / |g' - m(s_t)| (the part of the
 object's displacement that a_t made; 0 = none).  A pair whose action had no effect teaches the
-HID loss to regress the actor onto that exploration action for nothing.  Runs on MuJoCo's C engine (``envs.fetch.host``, the MJX env's
-twin on the same edited model; no compile, seconds on a CPU) from the reference recordings' starts
+HID loss to regress the actor onto that exploration action for nothing; the trainers can drop such
+pairs with ``hid.action_effect_test`` (``--effect-tolerance``).  Runs on MuJoCo's C engine
+(``envs.fetch.host``, the MJX env's twin on the same edited model; no compile, seconds on a CPU)
+from the reference recordings' starts
 (``tests/fixtures/fetch``), with two behaviours: the task's scripted controller
 (``envs/fetch/scripted.py``) under DDPG's exploration (a uniform random action with probability
 0.3, else N(0, 0.2) added; a stand-in for a policy that has learnt the task), and uniform random
