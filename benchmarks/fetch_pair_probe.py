@@ -32,9 +32,9 @@ import numpy as np
 
 from envs.fetch import scripted
 from envs.fetch.host import HostFetch
+from envs.fetch.model import DISTANCE_THRESHOLD  # gymnasium-robotics' success distance (every Fetch task)
 from benchmarks.fetch_parity import FIXTURES, STEPS
 
-DISTANCE_THRESHOLD = 0.05  # gymnasium-robotics' success distance (every Fetch task)
 BEHAVIOURS = ("scripted+noise", "random")
 NO_EFFECT = 0.01  # metres: a_t moved the object's end point by less than this
 

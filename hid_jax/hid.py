@@ -184,6 +184,12 @@ def _test_budget(rows: int, fraction: float) -> int:
     return max(1, min(rows, math.ceil(fraction * rows)))
 
 
+def _first_in_random_order(key: jax.Array, mask: jax.Array, budget: int) -> jax.Array:
+    """Indices (last axis) of ``budget`` rows per row of ``mask``: its True entries first, at random among them."""
+    _, pick = jax.lax.top_k(mask + 0.5 * jax.random.uniform(key, mask.shape), budget)
+    return pick
+
+
 def interaction_test(env: GoalEnv, greedy: Policy, params: Any, key: jax.Array, cands: Candidates, k_max: int,
                      fraction: float = 1.0) -> jax.Array:
     """Keep (s_t, g') as k-step if the greedy policy from s_t does not reach g' in < k steps.
@@ -215,7 +221,7 @@ def interaction_test(env: GoalEnv, greedy: Policy, params: Any, key: jax.Array, 
     if budget == rows:
         pick = jnp.broadcast_to(jnp.arange(rows), need.shape)
     else:  # the pairs that can pass first, in random order
-        _, pick = jax.lax.top_k(need + 0.5 * jax.random.uniform(k_pick, need.shape), budget)  # (K-1, budget)
+        pick = _first_in_random_order(k_pick, need, budget)  # (K-1, budget)
     column = jnp.arange(1, k_max)[:, None]  # column j holds k = j + 1
     gather = lambda x: by_k(x)[pick, column].reshape((-1,) + x.shape[1:])
     states = jax.vmap(env.restore)(jax.tree.map(gather, cands.sim), gather(cands.goal))
@@ -258,8 +264,8 @@ def action_effect_test(env: GoalEnv, key: jax.Array, cands: Candidates, episodes
     budget = min(n, _test_budget(e * t_len, fraction) * k_max)
     if budget == n:
         pick = jnp.arange(n)
-    else:  # the pairs to test first, in random order
-        _, pick = jax.lax.top_k(usable + 0.5 * jax.random.uniform(key, (n,)), budget)
+    else:
+        pick = _first_in_random_order(key, usable, budget)
     episode, t = pick // (t_len * k_max), (pick // k_max) % t_len
     states = jax.vmap(env.restore)(jax.tree.map(lambda x: x[pick], cands.sim), cands.goal[pick])
     step_t = jnp.minimum(t[:, None] + jnp.arange(k_max)[None], t_len - 1)  # (B, k_max): a_t .. a_{t+k_max-1}

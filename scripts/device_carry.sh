@@ -11,8 +11,12 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY="${PYTHON:-python3}"
-WHEELS="mujoco==3.17.0 mujoco-mjx==3.17.0 brax==0.14.2 trimesh==5.2.5 etils==1.15.0 glfw PyOpenGL absl-py
-  ml_collections fsspec zipp websockets jaxopt tensorboardx"
+# mujoco / mujoco-mjx as pyproject.toml pins them (the GPU must run what the tests ran); the rest as
+# last tested on the GPU image (brax within pyproject's range)
+MUJOCO=$("$PY" -c "import tomllib; deps = tomllib.load(open('pyproject.toml', 'rb'))['project']['dependencies']
+print(' '.join(d for d in deps if d.startswith(('mujoco==', 'mujoco-mjx=='))))")
+WHEELS="$MUJOCO brax==0.14.2 trimesh==5.2.5 etils==1.15.0 glfw PyOpenGL absl-py ml_collections fsspec zipp
+  websockets jaxopt tensorboardx"
 for p in /.whl/ /.assets/; do grep -qxF "$p" .git/info/exclude 2>/dev/null || echo "$p" >> .git/info/exclude; done
 
 rm -rf .whl && mkdir -p .whl
