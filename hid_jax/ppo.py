@@ -82,7 +82,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Any, Dict, Optional, Sequence, Tuple
+from typing import Any, ClassVar, Dict, Optional, Sequence, Tuple
 
 import flax.linen as nn
 import jax
@@ -149,6 +149,11 @@ class PPOConfig(MethodFlags):
     k_growth_window: int = hidlib.K_GROWTH_WINDOW
     # --- networks
     hidden: Tuple[int, ...] = (64, 64)
+
+    # Used by make_train in arithmetic only (hid_jax.sweep.vmap_configs): e.g. PPO, PPO+HER and
+    # PPO r10 train as one program.  Not final_log_std: None or a number picks the code path.
+    VMAPPABLE: ClassVar[Tuple[str, ...]] = ("her_prob", "success_reward", "hid_weight", "gamma", "gae_lambda", "lr",
+                                            "hid_lr", "clip_eps", "ent_coef", "init_log_std", "k_growth_threshold")
 
     def validate(self) -> None:
         def bad(field, why):
@@ -479,15 +484,27 @@ def make_train(env: GoalEnv, config: PPOConfig, eval_key: Optional[jax.Array] = 
             metrics["log_std"] = jnp.mean(log_std)
         return update_normalizers(runner, episodes), episodes, metrics
 
-    def iteration(runner: Runner, _):
+    # One iteration as three parts (rollout | relabel + TEST | PPO and HID gradient steps), as in
+    # hid_jax.continuous: lax.scan chains them, and training.run(compile_apart=True) compiles each
+    # as its own program, so the physics traced in the rollout, the TEST and the evaluation compile
+    # at once instead of one after another.
+    def collect_part(runner: Runner):
         key, k_roll, k_test, k_her, k_perm, k_hid = jax.random.split(runner.key, 6)
         if c.uses_rl and scheduled_std:  # this iteration's log-std, for acting, old log-probs and the loss
             runner = runner.replace(policy={**runner.policy, "log_std": exploration_log_std(runner)})
         runner, episodes, metrics = collect(runner.replace(key=key), k_roll)
+        return runner, episodes, metrics, (k_test, k_her, k_perm, k_hid)
+
+    def relabel_test_store_part(carry):
+        runner, episodes, metrics, keys = carry
         if c.uses_hid:
-            buf, test_metrics = relabel_and_test(runner, episodes, k_test)
+            buf, test_metrics = relabel_and_test(runner, episodes, keys[0])
             runner = runner.replace(hid_buffer=buf)
-            metrics.update(test_metrics)
+            metrics = {**metrics, **test_metrics}
+        return runner, episodes if c.uses_rl else None, metrics, keys  # the PPO batch needs them
+
+    def update_part(carry):
+        runner, episodes, metrics, (_, k_her, k_perm, k_hid) = carry
         n = c.num_envs * t_len
         if c.uses_rl:
             batch = ppo_batch(runner, episodes, k_her)
@@ -500,7 +517,7 @@ def make_train(env: GoalEnv, config: PPOConfig, eval_key: Optional[jax.Array] = 
         clip = c.clip_eps * frac
         runner, upd = jax.lax.scan(lambda r, inp: minibatch_step(r, inp, batch, clip), runner,
                                    (idx, jax.random.split(k_hid, steps_per_iteration)))
-        metrics.update({name: jnp.mean(v) for name, v in upd.items()})
+        metrics = {**metrics, **{name: jnp.mean(v) for name, v in upd.items()}}
         if c.uses_rl:
             metrics["clip"] = clip * jnp.ones(())
             metrics["log_std"] = jnp.mean(runner.policy["log_std"])
@@ -511,6 +528,6 @@ def make_train(env: GoalEnv, config: PPOConfig, eval_key: Optional[jax.Array] = 
         episodes = rollout_from(env, deterministic, bundle_of(runner), jax.random.key(0), eval_states, t_len)
         return {"eval_success": jnp.mean(episodes.success)}  # is_success at the last step
 
-    trainer = chunked_trainer(init, iteration, evaluate, c,
+    trainer = chunked_trainer(init, (collect_part, relabel_test_store_part, update_part), evaluate, c,
                               policy=lambda runner, obs: deterministic(bundle_of(runner), obs, None))
     return trainer._replace(stages={"collect": collect, "evaluate": evaluate})

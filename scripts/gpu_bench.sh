@@ -164,6 +164,15 @@ gt_random|PCHID ground truth|--hid-epsilon 1.0}" bash "$0" gridworld_race ;;
         lim "${FETCH_LIMIT:-540}" python3 -m benchmarks.fetch_train_speed --task FetchPush --method PEHID --stages \
           --options "$kv" ${FETCH_GPU_LOCK:+--gpu-lock "$FETCH_GPU_LOCK"} --out "$out/fetch_train_parts.json"
       fi ;;
+    fetch_reach)
+      # Fig. 4 and Fig. 5c on FetchReach (the paper preset's layout, 5 episodes per PPO update), to
+      # episode 200 by default (issue 5's PCHID >= 0.97 training success by then): methods that differ
+      # only in numbers train as one program (PPO / PPO r10 / PPO+HER; PCHID+PPO / PCHID+HER: 7
+      # methods, 4 programs), 4 at once, each chunk's parts compiled apart. REACH_OPTS on top.
+      lim "${FETCH_LIMIT:-540}" python3 -m experiments.fetch_reach --preset paper --methods fig4,fig5c \
+        --seeds "${FETCH_SEEDS:-3}" --steps 10000 --eval-every 10 --vmap-methods true --compile-apart true \
+        --parallel-methods 4 ${REACH_OPTS:-} --checkpoint-every 1000 --overwrite true --out /tmp/fetch_reach
+      tar czf "$out/fetch_reach.tgz" --exclude=checkpoints -C /tmp fetch_reach ;;
     fetch_compile)
       # The trainer's chunk compiled as one program and apart (training.compiled_apart), one after the
       # other so that neither shares the host's cores: compile seconds and seconds per chunk of each.

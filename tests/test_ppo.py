@@ -195,6 +195,49 @@ def test_same_key_same_metrics_and_seeds_differ(point):
     assert np.isfinite(loss).all() and not np.array_equal(loss[0], loss[1])
 
 
+@pytest.mark.parametrize("overrides", [dict(her_prob=0.8, hid="pchid", k_max=2, combine="joint",
+                                            final_log_std=-2.0),
+                                       dict(rl="none", hid="pchid", k_max=2)])
+def test_compile_apart_trains_as_one_program(point, overrides):
+    """``run(compile_apart=True)``: the iteration's three parts (rollout | relabel + TEST | gradient
+    steps) and the evaluation as separate programs train as the one-program chunk does."""
+    trainer = make_train(point, PPOConfig(**{**BASE, "num_envs": 4, "num_iterations": 4, "eval_every": 2,
+                                             "epochs": 2}, **overrides))
+    assert len(trainer.iteration_parts) == 3
+    keys = jax.random.split(jax.random.key(5), 2)
+    runner_a, a = run(trainer, keys)
+    runner_b, b = run(trainer, keys, compile_apart=True)
+    assert int(runner_a.hid_buffer.size.sum()) > 0
+    chex.assert_trees_all_equal(a, b)  # bit for bit on the CPU: metrics, buffers, parameters
+    chex.assert_trees_all_equal(runner_a, runner_b)
+
+
+def test_vmapped_configs_equal_separate_runs(point):
+    """PCHID+PPO joint beside PCHID+HER with PPO r10's success reward (her_prob, success_reward)
+    as one program (hid_jax.sweep): each row trains as it does alone."""
+    from hid_jax import sweep
+
+    joint = PPOConfig(**{**BASE, "num_envs": 4, "num_iterations": 4, "eval_every": 2, "epochs": 2},
+                      hid="pchid", k_max=2, combine="joint")
+    configs = [joint, dataclasses.replace(joint, her_prob=0.8, success_reward=10.0)]
+    keys = jax.random.split(jax.random.key(2), 2)
+    _, stacked = run(sweep.vmap_configs(lambda c: make_train(point, c), configs), keys)
+    per_config = sweep.split(stacked, len(configs))
+    for config, got in zip(configs, per_config):
+        _, alone = run(make_train(point, config), keys)
+        for name in ("episode_return", "policy_loss", "value_loss", "hid_loss"):
+            np.testing.assert_allclose(got["train"][name], alone["train"][name], rtol=2e-4, atol=1e-5, err_msg=name)
+        np.testing.assert_allclose(got["eval_success"], alone["eval_success"], atol=1e-6)
+    assert not np.allclose(per_config[0]["train"]["value_loss"], per_config[1]["train"]["value_loss"])
+
+
+def test_code_path_fields_do_not_vmap(point):
+    from hid_jax import sweep
+
+    with pytest.raises(ValueError, match=r"fields \['final_log_std'\] differ"):
+        sweep.vmap_configs(lambda c: make_train(point, c), [PPOConfig(**BASE), PPOConfig(**BASE, final_log_std=-1.6)])
+
+
 def test_stored_observations_train_exactly_as_reobserved_sims(point):
     """PCHID+PPO on an env that stores observations: the HID buffer keeps observations, not sims,
     and training is bit for bit that of re-observing the sims."""
