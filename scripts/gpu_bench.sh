@@ -248,13 +248,21 @@ JOBS
       #   r97|--num-envs 1024 --updates-per-iteration 1024 --batch-size 4864 ..."
       # Two cold compiles at once take about twice a solo one (session 34): both runs then need
       # more than a call's 600 s at 3 seeds.
+      # A cold 3-seed PEHID compile can take a call's first ~300 s (session 35), so a run may stop at
+      # the limit (a checkpoint is saved on SIGTERM): FETCH_RESUME=1 in the next call, on the same warm
+      # machine (it is given back 30 s after a call), continues each named run that has one.
       mkdir -p /tmp/fetch_race
       while IFS='|' read -r name opts; do
         [ -z "$name" ] && continue
+        run_args=(--preset gpu --methods "${FETCH_METHODS:-PEHID}" --seeds "${FETCH_SEEDS:-1}" $opts
+                  --checkpoint-every 1000 --overwrite true --out "/tmp/fetch_race/$name")
+        if [ -n "${FETCH_RESUME:-}" ]; then
+          [ -d "/tmp/fetch_race/$name/checkpoints" ] || { echo "FETCH_RESUME: no checkpoint of $name here"; continue; }
+          run_args=(--resume "/tmp/fetch_race/$name")
+        fi
         ( XLA_PYTHON_CLIENT_PREALLOCATE=false timeout -k 20 "${FETCH_LIMIT:-540}" python3 -m "experiments.fetch_${FETCH_TASK:-push}" \
-            --preset gpu --methods "${FETCH_METHODS:-PEHID}" \
-            --seeds "${FETCH_SEEDS:-1}" $opts --checkpoint-every 1000 --overwrite true --out "/tmp/fetch_race/$name" 2>&1 \
-            | grep --line-buffered -v -i -E "warning|warp" > "$out/$name.log"; echo "rc=${PIPESTATUS[0]}" >> "$out/$name.log" ) &
+            "${run_args[@]}" 2>&1 \
+            | grep --line-buffered -v -i -E "warning|warp" >> "$out/$name.log"; echo "rc=${PIPESTATUS[0]}" >> "$out/$name.log" ) &
       done <<< "${FETCH_RUNS:?name|options lines}"
       wait
       for f in "$out"/*.log; do echo "--- $f"; tail -5 "$f"; done
