@@ -14,6 +14,7 @@ from hid_jax.continuous import (ContinuousConfig, make_train, normalize, normali
                                 normalizer_update, run)
 from hid_jax.losses import actor_loss, critic_loss, critic_targets
 from hid_jax.rollout import collect_episodes, first_success_step
+from tests.compile_apart_check import assert_compiled_apart_equals_one_program
 from tests.normaliser_reference import assert_normaliser_fits
 from tests.storing import StoringPointReach
 
@@ -328,9 +329,5 @@ def test_compile_apart_trains_as_one_program(point, method):
                               **METHODS[method][0])
     trainer = make_train(point, config)
     assert len(trainer.iteration_parts) == 3
-    keys = jax.random.split(jax.random.key(7), 2)
-    runner_a, a = run(trainer, keys)
-    runner_b, b = run(trainer, keys, compile_apart=True)
-    assert int(runner_a.hid_buffer.size.sum()) > 0
-    chex.assert_trees_all_equal(a, b)  # bit for bit on the CPU: metrics, buffers, parameters
-    chex.assert_trees_all_equal(runner_a, runner_b)
+    runner, _ = assert_compiled_apart_equals_one_program(trainer, jax.random.split(jax.random.key(7), 2))
+    assert int(runner.hid_buffer.size.sum()) > 0

@@ -12,6 +12,7 @@ import pytest
 import envs
 from hid_jax import hid, losses
 from hid_jax.ppo import PPOConfig, make_train, run
+from tests.compile_apart_check import assert_compiled_apart_equals_one_program
 from tests.normaliser_reference import assert_normaliser_fits
 from tests.storing import StoringPointReach
 
@@ -204,12 +205,8 @@ def test_compile_apart_trains_as_one_program(point, overrides):
     trainer = make_train(point, PPOConfig(**{**BASE, "num_envs": 4, "num_iterations": 4, "eval_every": 2,
                                              "epochs": 2}, **overrides))
     assert len(trainer.iteration_parts) == 3
-    keys = jax.random.split(jax.random.key(5), 2)
-    runner_a, a = run(trainer, keys)
-    runner_b, b = run(trainer, keys, compile_apart=True)
-    assert int(runner_a.hid_buffer.size.sum()) > 0
-    chex.assert_trees_all_equal(a, b)  # bit for bit on the CPU: metrics, buffers, parameters
-    chex.assert_trees_all_equal(runner_a, runner_b)
+    runner, _ = assert_compiled_apart_equals_one_program(trainer, jax.random.split(jax.random.key(5), 2))
+    assert int(runner.hid_buffer.size.sum()) > 0
 
 
 def test_vmapped_configs_equal_separate_runs(point):

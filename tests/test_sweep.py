@@ -2,7 +2,6 @@
 
 import dataclasses
 
-import chex
 import jax
 import numpy as np
 import pytest
@@ -10,6 +9,7 @@ import pytest
 import envs
 from hid_jax import sweep
 from hid_jax.discrete import DiscreteConfig, make_train, run
+from tests.compile_apart_check import assert_compiled_apart_equals_one_program
 
 BASE = dict(num_envs=8, num_iterations=8, eval_every=4, updates_per_iteration=8, gamma=0.98, batch_size=64,
             hid_batch_size=64, hid_lr=1e-3, replay_transitions=2000, hid_buffer_size=2000)
@@ -91,9 +91,5 @@ def test_vmapped_configs_compiled_apart_equal_one_program(bitflip5):
     configs = [DiscreteConfig(**BASE, rl="dqn", hid="pchid", combine="average", her_prob=0.8, hid_weight=w)
                for w in (0.1, 0.03)]
     trainer = sweep.vmap_configs(lambda c: make_train(bitflip5, c), configs)
-    keys = jax.random.split(jax.random.key(1), 2)
-    runner_a, a = run(trainer, keys)
-    runner_b, b = run(trainer, keys, compile_apart=True)
-    assert b["train"]["td_loss"].shape == (2, 2, 2, 4)  # seeds, chunks, configs, iterations
-    chex.assert_trees_all_equal(a, b)
-    chex.assert_trees_all_equal(runner_a, runner_b)
+    _, metrics = assert_compiled_apart_equals_one_program(trainer, jax.random.split(jax.random.key(1), 2))
+    assert metrics["train"]["td_loss"].shape == (2, 2, 2, 4)  # seeds, chunks, configs, iterations
