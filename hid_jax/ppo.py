@@ -30,9 +30,12 @@ One iteration is
     HER-relabel whole episodes of the on-policy batch -> values, old log-probs, GAE ->
     ``epochs`` x (shuffled minibatches: PPO step [+ one HID step])
 
-inside ``lax.scan``; ``chunk`` runs ``eval_every`` iterations and evaluates the mean
-action on a fixed set of ``eval_episodes`` freshly sampled episodes (success =
-``is_success`` at the last step), like :mod:`hid_jax.continuous`.
+inside ``lax.scan``, in three parts (rollout | relabel + TEST | gradient steps) that
+``training.run(compile_apart=True)`` compiles as separate programs; ``chunk`` runs
+``eval_every`` iterations and evaluates the mean action on a fixed set of
+``eval_episodes`` freshly sampled episodes (success = ``is_success`` at the last step),
+like :mod:`hid_jax.continuous`.  Configs that differ only in ``PPOConfig.VMAPPABLE``
+fields (PPO, PPO+HER, PPO r10) train as one program (:mod:`hid_jax.sweep`).
 
 Policy.  Gaussian in the unit-scaled action box with a state-independent, learned
 log-std (with ``final_log_std`` set, the log-std is not learned but scheduled: it moves

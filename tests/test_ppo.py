@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 import envs
-from hid_jax import hid, losses
+from hid_jax import hid, losses, sweep
 from hid_jax.ppo import PPOConfig, make_train, run
 from tests.compile_apart_check import assert_compiled_apart_equals_one_program
 from tests.normaliser_reference import assert_normaliser_fits
@@ -212,8 +212,6 @@ def test_compile_apart_trains_as_one_program(point, overrides):
 def test_vmapped_configs_equal_separate_runs(point):
     """PCHID+PPO joint beside PCHID+HER with PPO r10's success reward (her_prob, success_reward)
     as one program (hid_jax.sweep): each row trains as it does alone."""
-    from hid_jax import sweep
-
     joint = PPOConfig(**{**BASE, "num_envs": 4, "num_iterations": 4, "eval_every": 2, "epochs": 2},
                       hid="pchid", k_max=2, combine="joint")
     configs = [joint, dataclasses.replace(joint, her_prob=0.8, success_reward=10.0)]
@@ -229,8 +227,6 @@ def test_vmapped_configs_equal_separate_runs(point):
 
 
 def test_code_path_fields_do_not_vmap(point):
-    from hid_jax import sweep
-
     with pytest.raises(ValueError, match=r"fields \['final_log_std'\] differ"):
         sweep.vmap_configs(lambda c: make_train(point, c), [PPOConfig(**BASE), PPOConfig(**BASE, final_log_std=-1.6)])
 
