@@ -23,6 +23,7 @@ the same results, one compiled physics body.  On a GPU the batch is vmapped.
 
 from __future__ import annotations
 
+import ast
 import copy
 import dataclasses
 import importlib
@@ -54,6 +55,8 @@ class Method:
     family: str  # "ddpg" (hid_jax.continuous) or "ppo" (hid_jax.ppo)
     overrides: Mapping[str, Any] = dataclasses.field(default_factory=dict)
     note: str = ""
+    # Set last, over the experiment's options too: the fields of a --methods variant (with_variants)
+    fixed: Mapping[str, Any] = dataclasses.field(default_factory=dict)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -143,6 +146,37 @@ def available(methods: Mapping[str, Method]) -> Dict[str, Method]:
     return {n: m for n, m in methods.items() if family_module(m.family) is not None}
 
 
+def with_variants(requested: str, methods: Mapping[str, Method]) -> Dict[str, Method]:
+    """``methods`` plus the variants that ``--methods`` names: ``NAME[field=value;...]`` is method
+    NAME with those fields of its family's config set last (over the experiment's options too),
+    e.g. ``PEHID[hid_weight=0.1]``.  Values are Python literals.  With ``--vmap-methods true``, a
+    variant that differs from its base only in the config's ``VMAPPABLE`` fields trains with it
+    as one program: a hyperparameter sweep from the command line."""
+    out = dict(methods)
+    for part in (p.strip() for p in requested.split(",")):
+        if "[" not in part and "]" not in part:
+            continue
+        base, sep, rest = part.partition("[")
+        base = base.strip()
+        if not sep or not rest.endswith("]") or "[" in rest[:-1] or "]" in rest[:-1]:
+            raise ValueError(f"--methods: {part!r} is not NAME[field=value;...]")
+        if base not in methods:
+            raise ValueError(f"--methods: {part!r}: unknown method {base!r}; methods are {list(methods)}")
+        fixed: Dict[str, Any] = {}
+        for item in (i.strip() for i in rest[:-1].split(";")):
+            field_name, eq, value = (x.strip() for x in item.partition("="))
+            if not eq or not field_name.isidentifier():
+                raise ValueError(f"--methods: {part!r}: {item!r} is not field=value")
+            try:
+                fixed[field_name] = ast.literal_eval(value)
+            except (ValueError, SyntaxError):
+                raise ValueError(f"--methods: {part!r}: {value!r} is not a Python literal") from None
+        method = methods[base]
+        out[part] = dataclasses.replace(method, fixed={**method.fixed, **fixed},
+                                        note=f"{base} with {', '.join(f'{k}={v!r}' for k, v in fixed.items())}")
+    return out
+
+
 # --------------------------------------------------------------------------- options
 @dataclasses.dataclass(frozen=True)
 class FetchExperiment(common.PCHIDExperimentConfig):
@@ -150,7 +184,8 @@ class FetchExperiment(common.PCHIDExperimentConfig):
 
     out: str = field("runs/fetch", "run folder (summary.json, curves.json, results.md, PNG plots)")
     seeds: int = field(3, "seeds, trained in parallel under vmap")
-    methods: str = field("all", "comma-separated method names or figure keys")
+    methods: str = field("all", "comma-separated method names or figure keys; NAME[field=value;...] is method "
+                                "NAME with those config fields set (e.g. PEHID[hid_weight=0.1])")
     parallel_methods: int = field(4, "methods trained at once (host threads); >1 helps on a GPU")
     # Off here: a Fetch method fills a GPU by itself, and experiments.render restores one
     # method's checkpoint, not a group's.
@@ -224,6 +259,14 @@ class FetchExperiment(common.PCHIDExperimentConfig):
 
 
 # --------------------------------------------------------------------------- configs
+def with_variants_listed(listed: Sequence[str], names: Sequence[str]) -> list:
+    """A figure's methods with each variant in ``names`` (``NAME[...]``) placed after its NAME."""
+    out = []
+    for m in listed:
+        out += [m] + [n for n in names if n.startswith(m + "[") and n not in listed]
+    return out
+
+
 def method_config(method: Method, exp: FetchExperiment) -> Any:
     """The family config of ``method`` under the experiment's budget and options."""
     module = family_module(method.family)
@@ -244,10 +287,12 @@ def method_config(method: Method, exp: FetchExperiment) -> Any:
                       **exp.curriculum())
         if values.get("rl") != "none" and values.get("combine", "joint") == "joint":
             values["hid_weight"] = exp.hid_weight
+    values.update(method.fixed)
     names = {f.name for f in dataclasses.fields(cls)}
     unknown = sorted(set(values) - names)
     if unknown:
-        raise ValueError(f"{cls.__name__} has no field(s) {unknown} (method table of experiments/fetch_common.py)")
+        where = "--methods variant" if set(unknown) <= set(method.fixed) else "method table of experiments/fetch_common.py"
+        raise ValueError(f"{cls.__name__} has no field(s) {unknown} ({where})")
     config = cls(**values)
     config.validate()
     return config
@@ -414,9 +459,10 @@ def main(task: str, experiment: str, methods: Mapping[str, Method], figure_keys:
     class Options(config_class):
         def validate(self) -> None:
             super().validate()
-            for name in select(self, methods, figure_keys):
+            variants = with_variants(self.methods, methods)
+            for name in select(self, variants, figure_keys):
                 try:
-                    method_config(methods[name], self)
+                    method_config(variants[name], self)
                 except ValueError as err:
                     raise ValueError(f"--methods {name}: {err}") from None
 
@@ -426,7 +472,9 @@ def main(task: str, experiment: str, methods: Mapping[str, Method], figure_keys:
     enable_compile_cache(exp.compile_cache)
     run_dir = runs.prepare_run_dir(exp.out, exp.overwrite, resume=bool(exp.resume))
     runs.save_config(run_dir, exp, resume=bool(exp.resume))
+    methods = with_variants(exp.methods, methods)
     names = select(exp, methods, figure_keys)
+    figures = {title: {**f, "methods": with_variants_listed(f["methods"], names)} for title, f in figures.items()}
     env = make_env(task, exp.batching, exp.physics)
     configs = {n: method_config(methods[n], exp) for n in names}
     runs.say(f"{experiment}: {', '.join(names)}; {exp.seeds} seeds x {_k(exp.steps)} env steps "

@@ -154,6 +154,7 @@ def open_run(run_dir) -> Run:
     script = SCRIPTS[experiment]
     options = _options(script, saved, path)
     try:
+        script = dataclasses.replace(script, methods=fc.with_variants(options.methods, script.methods))
         selected = fc.select(options, script.methods, script.figure_keys)
     except ValueError as err:
         raise RenderError(f"{config}: {err}") from None

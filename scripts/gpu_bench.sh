@@ -246,6 +246,7 @@ JOBS
       # collected transition, baselines' HER and the gpu preset's, against 64):
       #   FETCH_RUNS="r64|--num-envs 1024 --updates-per-iteration 800 --batch-size 4096 ...
       #   r97|--num-envs 1024 --updates-per-iteration 1024 --batch-size 4864 ..."
+      # A hyperparameter sweep as one program: "hw|--vmap-methods true --methods PEHID,PEHID[hid_weight=0.1]".
       # Two cold compiles at once take about twice a solo one (session 34): both runs then need
       # more than a call's 600 s at 3 seeds.
       # A cold 3-seed PEHID compile can take a call's first ~300 s (session 35), so a run may stop at
@@ -254,8 +255,10 @@ JOBS
       mkdir -p /tmp/fetch_race
       while IFS='|' read -r name opts; do
         [ -z "$name" ] && continue
+        set -f  # no globbing of the options: a method variant such as PEHID[hid_weight=0.1] stays as written
         run_args=(--preset gpu --methods "${FETCH_METHODS:-PEHID}" --seeds "${FETCH_SEEDS:-1}" $opts
                   --checkpoint-every 1000 --overwrite true --out "/tmp/fetch_race/$name")
+        set +f
         if [ -n "${FETCH_RESUME:-}" ]; then
           [ -d "/tmp/fetch_race/$name/checkpoints" ] || { echo "FETCH_RESUME: no checkpoint of $name here"; continue; }
           run_args=(--resume "/tmp/fetch_race/$name")

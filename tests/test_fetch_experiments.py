@@ -40,6 +40,9 @@ def test_help_lists_every_option_and_the_backend_default(script, capsys):
     (["--eval-episodes", "50"], "--eval-episodes"),
     (["--batching", "gpu"], "--batching"),
     (["--methods", "nonsense"], "nonsense"),
+    (["--methods", "PEHID[hid_weight=x]"], "not a Python literal"),
+    (["--methods", "PEHID[no_such_field=1]"], "--methods variant"),
+    (["--methods", "PEHID[hid_weight=-1.0]"], "hid_weight"),  # the config's own validation
     (["--seeds", "x"], "--seeds"),
     (["--hid-weight", "-1"], "--hid-weight"),
     (["--hid-sampling", "k"], "--hid-sampling"),
@@ -137,6 +140,29 @@ def test_method_choices():
     assert fc.REACH_PAPER["PCHID std 1 to 0.2"] == "PCHID: " + fc.REACH_PAPER["PCHID"]
 
 
+def test_method_variants_set_fields_last_and_group_with_their_base():
+    """``--methods NAME[field=value;...]``: the variant's fields win over the experiment's options
+    (--hid-weight here), and a variant differing only in VMAPPABLE fields trains with its base."""
+    from experiments import common
+
+    requested = "PEHID,PEHID[hid_weight=0.1;actor_lr=5e-4],DDPG+HER"
+    methods = fc.with_variants(requested, fc.TABLE1_METHODS)
+    exp = fc.FetchExperiment(methods=requested, hid_weight=1.0)
+    assert fc.select(exp, methods, {}) == ["PEHID", "PEHID[hid_weight=0.1;actor_lr=5e-4]", "DDPG+HER"]
+    base, variant = (fc.method_config(methods[n], exp) for n in ("PEHID", "PEHID[hid_weight=0.1;actor_lr=5e-4]"))
+    assert (base.hid_weight, variant.hid_weight, variant.actor_lr) == (1.0, 0.1, 5e-4)
+    assert dataclasses.replace(variant, hid_weight=1.0, actor_lr=base.actor_lr) == base
+    configs = {n: fc.method_config(methods[n], exp) for n in fc.select(exp, methods, {})}
+    assert [[n for n, _ in g] for g in common.vmap_groups(configs)] == [
+        ["PEHID", "PEHID[hid_weight=0.1;actor_lr=5e-4]"], ["DDPG+HER"]]
+    assert fc.with_variants_listed(["DDPG+HER", "PEHID"], list(configs)) == [
+        "DDPG+HER", "PEHID", "PEHID[hid_weight=0.1;actor_lr=5e-4]"]
+    for bad, match in (("PEHID[hid_weight]", "not field=value"), ("Nope[k_max=2]", "unknown method 'Nope'"),
+                       ("PEHID[k_max=2", "not NAME"), ("PEHID[k_max=[1]]", "not NAME")):
+        with pytest.raises(ValueError, match=match):
+            fc.with_variants(bad, fc.TABLE1_METHODS)
+
+
 def test_sequential_batching_equals_vmap():
     def f(x, tree, c):
         return {"a": jnp.sin(x) * c + tree["y"].sum(), "b": tree["y"] * x}
@@ -157,10 +183,13 @@ def test_sequential_batching_equals_vmap():
 
 
 def test_fetch_training_end_to_end_on_cpu(tmp_path):
-    """FetchReach, DDPG+HER: 2 envs x 1 iteration, 2 gradient steps, 100 evaluation episodes,
-    through the real CLI; summary.json has the schema, the table and plots are written."""
+    """FetchReach, DDPG+HER and a variant of it (one vmapped program): 2 envs x 1 iteration, 2
+    gradient steps, 100 evaluation episodes, through the real CLI; summary.json has the schema,
+    the table and plots are written, for the variant too."""
     out = tmp_path / "run"
-    argv = ["--preset", "quick", "--methods", "DDPG+HER", "--seeds", "1", "--steps", "100", "--num-envs", "2",
+    variant = "DDPG+HER[her_prob=0.5]"
+    argv = ["--preset", "quick", "--methods", f"DDPG+HER,{variant}", "--vmap-methods", "true",
+            "--seeds", "1", "--steps", "100", "--num-envs", "2",
             "--eval-every", "1", "--eval-episodes", "100", "--updates-per-iteration", "2", "--batch-size", "32",
             "--hid-batch-size", "32", "--hidden", "32", "--hid-buffer-size", "1000", "--compile-cache", "",
             "--out", str(out)]
@@ -168,7 +197,7 @@ def test_fetch_training_end_to_end_on_cpu(tmp_path):
     proc = subprocess.run([sys.executable, "-m", "experiments.fetch_reach", *argv], capture_output=True, text=True,
                           timeout=900, env=env)
     assert proc.returncode == 0, proc.stderr[-3000:]
-    assert "1/1" in proc.stdout and "train success" in proc.stdout and "eta" in proc.stdout  # progress lines
+    assert "2/2" in proc.stdout and "train success" in proc.stdout and "eta" in proc.stdout  # progress lines
     data = json.loads((out / "summary.json").read_text())
     assert {"experiment", "config", "device", "jax_version", "wall_clock_s", "methods", "table"} <= set(data)
     assert data["experiment"] == "fetch_reach" and data["config"]["steps"] == 100
@@ -180,9 +209,12 @@ def test_fetch_training_end_to_end_on_cpu(tmp_path):
     assert "training success by episode" in results_md and "1.25M" not in results_md  # Reach's claims are per episode
     assert data["paper_env_steps"] is None
     assert (out / "success_vs_steps.png").stat().st_size > 0
-    assert (out / "methods" / "DDPG+HER.json").exists()
+    assert (out / "methods" / "DDPG+HER.json").exists() and (out / "methods" / f"{variant}.json").exists()
+    assert f"| {variant} | ddpg |" in results_md and data["config"]["methods"] == f"DDPG+HER,{variant}"
+    assert data["methods"][variant]["trained_with"] == ["DDPG+HER", variant]
     curves = json.loads((out / "curves.json").read_text())
     assert curves["FetchReach: success vs env steps"]["DDPG+HER"]["x"] == [100]
+    assert curves["FetchReach: success vs env steps"][variant]["x"] == [100]
 
 
 def test_first_reaching_and_success_at_episode():
