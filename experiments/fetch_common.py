@@ -172,8 +172,7 @@ def with_variants(requested: str, methods: Mapping[str, Method]) -> Dict[str, Me
             except (ValueError, SyntaxError):
                 raise ValueError(f"--methods: {part!r}: {value!r} is not a Python literal") from None
         method = methods[base]
-        out[part] = dataclasses.replace(method, fixed={**method.fixed, **fixed},
-                                        note=f"{base} with {', '.join(f'{k}={v!r}' for k, v in fixed.items())}")
+        out[part] = dataclasses.replace(method, fixed={**method.fixed, **fixed})
     return out
 
 

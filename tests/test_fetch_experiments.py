@@ -13,6 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from experiments import common
 from experiments import fetch_common as fc
 from experiments import fetch_pick_and_place, fetch_push, fetch_reach, fetch_slide
 
@@ -143,8 +144,6 @@ def test_method_choices():
 def test_method_variants_set_fields_last_and_group_with_their_base():
     """``--methods NAME[field=value;...]``: the variant's fields win over the experiment's options
     (--hid-weight here), and a variant differing only in VMAPPABLE fields trains with its base."""
-    from experiments import common
-
     requested = "PEHID,PEHID[hid_weight=0.1;actor_lr=5e-4],DDPG+HER"
     methods = fc.with_variants(requested, fc.TABLE1_METHODS)
     exp = fc.FetchExperiment(methods=requested, hid_weight=1.0)
