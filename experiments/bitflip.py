@@ -52,7 +52,8 @@ FIGURES = {
 @dataclasses.dataclass(frozen=True)
 class BitFlipExperiment(common.ExperimentConfig):
     out: str = field("runs/bitflip", "run folder (summary.json, curves.json, PNG plots)")
-    methods: str = field("fig1a", "comma-separated method names, 'fig1a' or 'all'")
+    methods: str = field("fig1a", "comma-separated method names, 'fig1a' or 'all'; NAME[field=value;...] is "
+                                  "method NAME with those config fields set (e.g. 'HER+0.10ID[hid_weight=0.2]')")
     n_bits: int = field(11, "number of bits")
     episode_length: int = field(0, "steps per episode; 0 means n_bits + 3 (the authors' setting)")
     frames: int = field(200_000, "environment steps per method and seed")
@@ -83,7 +84,7 @@ class BitFlipExperiment(common.ExperimentConfig):
         if self.episode_length < 0:
             raise ValueError(f"--episode-length must be >= 0, got {self.episode_length}")
         envs.make("BitFlip", n_bits=self.n_bits)
-        common.select_methods(self.methods, METHODS, {"fig1a": FIGURES["Fig 1a: HER + inverse dynamics"]["methods"]})
+        common.validate_methods(select(self), lambda name: method_config(name, self))
 
 
 PRESETS = {
@@ -93,15 +94,21 @@ PRESETS = {
 }
 
 
+def select(exp: BitFlipExperiment) -> list:
+    """``--methods`` resolved to method names and variants."""
+    return common.select_methods(exp.methods, METHODS, {"fig1a": FIGURES["Fig 1a: HER + inverse dynamics"]["methods"]})
+
+
 def method_config(name: str, exp: BitFlipExperiment) -> DiscreteConfig:
+    """The trainer config of method (or ``--methods`` variant) ``name`` under the experiment's options."""
     per_iteration = exp.envs_per_iteration * exp.steps_per_episode
-    return DiscreteConfig(
+    return common.with_variant_fields(DiscreteConfig(
         num_envs=exp.envs_per_iteration, num_iterations=exp.iterations, eval_every=exp.eval_every,
         updates_per_iteration=max(1, round(per_iteration * exp.update_ratio)),
         gamma=exp.gamma, lr=1e-3, batch_size=128, epsilon=exp.epsilon, target_update_every=100,
         replay_transitions=10_000, hid_lr=1e-3, hid_batch_size=500, hid_buffer_size=50_000,
-        hidden=(exp.hidden,), **METHODS[name],
-    )
+        hidden=(exp.hidden,), **METHODS[common.parse_variant(name)[0]],
+    ), name)
 
 
 def main(argv=None) -> dict:
@@ -109,14 +116,15 @@ def main(argv=None) -> dict:
     exp = parse_config(BitFlipExperiment, PRESETS, argv, description=__doc__, prog="python -m experiments.bitflip")
     run_dir = runs.prepare_run_dir(exp.out, exp.overwrite, resume=bool(exp.resume))
     runs.save_config(run_dir, exp, resume=bool(exp.resume))
-    names = common.select_methods(exp.methods, METHODS, {"fig1a": FIGURES["Fig 1a: HER + inverse dynamics"]["methods"]})
+    names = select(exp)
     env = envs.make("BitFlip", n_bits=exp.n_bits, episode_length=exp.steps_per_episode)
     start = time.time()
     configs = {name: method_config(name, exp) for name in names}
     with runs.exit_codes(run_dir), training.stop_on_signals():
         results = common.run_methods(env, configs, exp.seeds, exp.seed, parallel=exp.parallel_methods,
                                      vmap_methods=exp.vmap_methods, run_dir=run_dir, **exp.run_options())
-    summary = common.write_outputs(run_dir, "bitflip", exp, results, time.time() - start, FIGURES)
+    summary = common.write_outputs(run_dir, "bitflip", exp, results, time.time() - start,
+                                   common.figures_with_variants(FIGURES, names))
     refs = FIGURES["Fig 1a: HER + inverse dynamics"]["reference"]
     runs.say(f"{'method':16s} {'return(last100)':>18s} {'paper':>7s} {'eval success':>16s} {'wall s':>7s}")
     for name, r in summary["methods"].items():

@@ -18,11 +18,12 @@ same results; process 0 alone writes the run folder and prints (:mod:`hid_jax.ru
 
 from __future__ import annotations
 
+import ast
 import dataclasses
 import time
 import warnings
 from pathlib import Path
-from typing import Any, Callable, Dict, Mapping, Optional, Sequence
+from typing import Any, Callable, Dict, Mapping, Optional, Sequence, Tuple
 
 import jax
 import jax.numpy as jnp
@@ -104,11 +105,38 @@ def seed_keys(seed: int, seeds: int) -> jax.Array:
     return jax.random.split(jax.random.key(seed), seeds)
 
 
+def parse_variant(name: str) -> Tuple[str, Dict[str, Any]]:
+    """``NAME[field=value;...]`` (a ``--methods`` variant: method NAME with those config fields set
+    last) as ``(NAME, {field: value})``, values read as Python literals; a plain name as
+    ``(name, {})``.  ValueError for a malformed one."""
+    if "[" not in name and "]" not in name:
+        return name, {}
+    base, _, rest = name.partition("[")
+    if not rest.endswith("]") or "[" in rest[:-1] or "]" in rest[:-1]:
+        raise ValueError(f"--methods: {name!r} is not NAME[field=value;...]")
+    fields: Dict[str, Any] = {}
+    for item in (i.strip() for i in rest[:-1].split(";")):
+        field_name, eq, value = (x.strip() for x in item.partition("="))
+        if not eq or not field_name.isidentifier():
+            raise ValueError(f"--methods: {name!r}: {item!r} is not field=value")
+        try:
+            fields[field_name] = ast.literal_eval(value)
+        except (ValueError, SyntaxError):
+            raise ValueError(f"--methods: {name!r}: {value!r} is not a Python literal") from None
+    return base.strip(), fields
+
+
 def select_methods(requested: str, methods: Mapping[str, Any], figures: Mapping[str, Sequence[str]]) -> list:
-    """Resolve ``--methods`` ("all", figure names and/or method names, comma-separated)."""
+    """Resolve ``--methods``: "all", figure names, method names and variants ``NAME[field=value;...]``
+    of a method (:func:`parse_variant`), comma-separated."""
     names: list = []
     for part in [p.strip() for p in requested.split(",") if p.strip()]:
-        if part == "all":
+        base, fields = parse_variant(part)
+        if fields:
+            if base not in methods:
+                raise ValueError(f"--methods: {part!r}: unknown method {base!r}; methods are {list(methods)}")
+            chosen = [part]
+        elif part == "all":
             chosen = list(methods)
         elif part in figures:
             chosen = list(figures[part])
@@ -121,6 +149,36 @@ def select_methods(requested: str, methods: Mapping[str, Any], figures: Mapping[
     if not names:
         raise ValueError("--methods selects nothing")
     return names
+
+
+def with_variant_fields(config: Any, name: str) -> Any:
+    """``config`` (a dataclass) with the fields of the ``--methods`` variant ``name`` set; ``config``
+    itself for a plain name.  ValueError for a field the config lacks."""
+    _, fields = parse_variant(name)
+    unknown = sorted(set(fields) - {f.name for f in dataclasses.fields(config)})
+    if unknown:
+        raise ValueError(f"{type(config).__name__} has no field(s) {unknown} (--methods variant)")
+    return dataclasses.replace(config, **fields)
+
+
+def validate_methods(names: Sequence[str], build: Callable[[str], Any]) -> None:
+    """Build and validate each method's config (``build(name)``), so that a bad value or field of a
+    ``--methods`` variant is refused when the options are parsed, before anything compiles."""
+    for name in names:
+        try:
+            build(name).validate()
+        except ValueError as err:
+            raise ValueError(f"--methods {name}: {err}") from None
+
+
+def figures_with_variants(figures: Mapping[str, Mapping[str, Any]], names: Sequence[str]) -> Dict[str, Dict[str, Any]]:
+    """Each figure with every variant in ``names`` (``NAME[...]``) drawn right after its NAME."""
+    def listed(methods):
+        out = []
+        for m in methods:
+            out += [m] + [n for n in names if n.startswith(m + "[") and n not in methods]
+        return out
+    return {title: {**f, "methods": listed(f["methods"])} for title, f in figures.items()}
 
 
 def discrete_status(name: str, config: Any, i: int, metrics: Dict[str, Any]) -> str:

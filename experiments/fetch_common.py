@@ -23,7 +23,6 @@ the same results, one compiled physics body.  On a GPU the batch is vmapped.
 
 from __future__ import annotations
 
-import ast
 import copy
 import dataclasses
 import importlib
@@ -147,32 +146,19 @@ def available(methods: Mapping[str, Method]) -> Dict[str, Method]:
 
 
 def with_variants(requested: str, methods: Mapping[str, Method]) -> Dict[str, Method]:
-    """``methods`` plus the variants that ``--methods`` names: ``NAME[field=value;...]`` is method
-    NAME with those fields of its family's config set last (over the experiment's options too),
-    e.g. ``PEHID[hid_weight=0.1]``.  Values are Python literals.  With ``--vmap-methods true``, a
-    variant that differs from its base only in the config's ``VMAPPABLE`` fields trains with it
-    as one program: a hyperparameter sweep from the command line."""
+    """``methods`` plus the variants that ``--methods`` names: ``NAME[field=value;...]``
+    (:func:`experiments.common.parse_variant`) is method NAME with those fields of its family's
+    config set last (over the experiment's options too), e.g. ``PEHID[hid_weight=0.1]``.  With
+    ``--vmap-methods true``, a variant that differs from its base only in the config's
+    ``VMAPPABLE`` fields trains with it as one program: a hyperparameter sweep from the command line."""
     out = dict(methods)
     for part in (p.strip() for p in requested.split(",")):
-        if "[" not in part and "]" not in part:
+        base, fixed = common.parse_variant(part)
+        if not fixed:
             continue
-        base, sep, rest = part.partition("[")
-        base = base.strip()
-        if not sep or not rest.endswith("]") or "[" in rest[:-1] or "]" in rest[:-1]:
-            raise ValueError(f"--methods: {part!r} is not NAME[field=value;...]")
         if base not in methods:
             raise ValueError(f"--methods: {part!r}: unknown method {base!r}; methods are {list(methods)}")
-        fixed: Dict[str, Any] = {}
-        for item in (i.strip() for i in rest[:-1].split(";")):
-            field_name, eq, value = (x.strip() for x in item.partition("="))
-            if not eq or not field_name.isidentifier():
-                raise ValueError(f"--methods: {part!r}: {item!r} is not field=value")
-            try:
-                fixed[field_name] = ast.literal_eval(value)
-            except (ValueError, SyntaxError):
-                raise ValueError(f"--methods: {part!r}: {value!r} is not a Python literal") from None
-        method = methods[base]
-        out[part] = dataclasses.replace(method, fixed={**method.fixed, **fixed})
+        out[part] = dataclasses.replace(methods[base], fixed={**methods[base].fixed, **fixed})
     return out
 
 
@@ -258,14 +244,6 @@ class FetchExperiment(common.PCHIDExperimentConfig):
 
 
 # --------------------------------------------------------------------------- configs
-def with_variants_listed(listed: Sequence[str], names: Sequence[str]) -> list:
-    """A figure's methods with each variant in ``names`` (``NAME[...]``) placed after its NAME."""
-    out = []
-    for m in listed:
-        out += [m] + [n for n in names if n.startswith(m + "[") and n not in listed]
-    return out
-
-
 def method_config(method: Method, exp: FetchExperiment) -> Any:
     """The family config of ``method`` under the experiment's budget and options."""
     module = family_module(method.family)
@@ -459,11 +437,7 @@ def main(task: str, experiment: str, methods: Mapping[str, Method], figure_keys:
         def validate(self) -> None:
             super().validate()
             variants = with_variants(self.methods, methods)
-            for name in select(self, variants, figure_keys):
-                try:
-                    method_config(variants[name], self)
-                except ValueError as err:
-                    raise ValueError(f"--methods {name}: {err}") from None
+            common.validate_methods(select(self, variants, figure_keys), lambda name: method_config(variants[name], self))
 
     Options.__name__ = config_class.__name__
     exp = parse_config(Options, presets_for_backend(presets, backend), argv, description=description,
@@ -473,7 +447,7 @@ def main(task: str, experiment: str, methods: Mapping[str, Method], figure_keys:
     runs.save_config(run_dir, exp, resume=bool(exp.resume))
     methods = with_variants(exp.methods, methods)
     names = select(exp, methods, figure_keys)
-    figures = {title: {**f, "methods": with_variants_listed(f["methods"], names)} for title, f in figures.items()}
+    figures = common.figures_with_variants(figures, names)
     env = make_env(task, exp.batching, exp.physics)
     configs = {n: method_config(methods[n], exp) for n in names}
     runs.say(f"{experiment}: {', '.join(names)}; {exp.seeds} seeds x {_k(exp.steps)} env steps "

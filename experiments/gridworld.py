@@ -85,7 +85,9 @@ FIGURE_KEYS = {"fig3a": "Fig 3a: comparison", "fig3b": "Fig 3b: TEST functions",
 @dataclasses.dataclass(frozen=True)
 class GridWorldExperiment(common.PCHIDExperimentConfig):
     out: str = field("runs/gridworld", "run folder (summary.json, curves.json, PNG plots)")
-    methods: str = field("all", "comma-separated method names or figure keys (" + ", ".join(FIGURE_KEYS) + ")")
+    methods: str = field("all", "comma-separated method names or figure keys (" + ", ".join(FIGURE_KEYS) + "); "
+                                "NAME[field=value;...] is method NAME with those config fields set "
+                                "(e.g. 'PCHID-5+HER[hid_lr=1e-3]')")
     size: int = field(16, "map size")
     episodes: int = field(500, "training episodes per method (one new map each)")
     envs_per_iteration: int = field(1, "episodes collected in parallel per iteration")
@@ -122,8 +124,8 @@ class GridWorldExperiment(common.PCHIDExperimentConfig):
         if self.episodes % (self.eval_every) or self.eval_every % self.envs_per_iteration:
             raise ValueError(f"--episodes ({self.episodes}) must be a multiple of --eval-every ({self.eval_every}), "
                              f"itself a multiple of --envs-per-iteration ({self.envs_per_iteration})")
-        common.select_methods(self.methods, METHODS, {k: FIGURES[v]["methods"] for k, v in FIGURE_KEYS.items()})
         envs.make("GridWorld", size=self.size)  # validates the size
+        common.validate_methods(select(self), lambda name: method_config(name, self))
 
 
 PRESETS = {
@@ -133,12 +135,18 @@ PRESETS = {
 }
 
 
+def select(exp: GridWorldExperiment) -> list:
+    """``--methods`` resolved to method names and variants."""
+    return common.select_methods(exp.methods, METHODS, {k: FIGURES[v]["methods"] for k, v in FIGURE_KEYS.items()})
+
+
 def method_config(name: str, exp: GridWorldExperiment) -> DiscreteConfig:
-    overrides = dict(METHODS[name])
+    """The trainer config of method (or ``--methods`` variant) ``name`` under the experiment's options."""
+    overrides = dict(METHODS[common.parse_variant(name)[0]])
     if overrides.get("rl") == "none":
         overrides["epsilon"] = exp.hid_epsilon
     iterations = exp.episodes // exp.envs_per_iteration
-    return DiscreteConfig(
+    return common.with_variant_fields(DiscreteConfig(
         num_envs=exp.envs_per_iteration, num_iterations=iterations,
         eval_every=exp.eval_every // exp.envs_per_iteration,
         updates_per_iteration=exp.updates_per_episode * exp.envs_per_iteration,
@@ -146,7 +154,7 @@ def method_config(name: str, exp: GridWorldExperiment) -> DiscreteConfig:
         hid_lr=exp.hid_lr, hid_batch_size=exp.hid_batch_size, hid_buffer_size=50_000, hid_sampling=exp.hid_sampling,
         average_outputs=exp.average_outputs, test_policy=exp.test_policy, rnd_input=exp.rnd_input,
         **exp.curriculum(), **overrides,
-    )
+    ), name)
 
 
 def main(argv=None) -> dict:
@@ -154,7 +162,7 @@ def main(argv=None) -> dict:
     exp = parse_config(GridWorldExperiment, PRESETS, argv, description=__doc__, prog="python -m experiments.gridworld")
     run_dir = runs.prepare_run_dir(exp.out, exp.overwrite, resume=bool(exp.resume))
     runs.save_config(run_dir, exp, resume=bool(exp.resume))
-    names = common.select_methods(exp.methods, METHODS, {k: FIGURES[v]["methods"] for k, v in FIGURE_KEYS.items()})
+    names = select(exp)
     env = envs.make("GridWorld", size=exp.size)
     eval_states = env.evaluation_set(exp.eval_maps)
     budget = jax.vmap(env.evaluation_budget)(eval_states)
@@ -164,7 +172,9 @@ def main(argv=None) -> dict:
         results = common.run_methods(env, configs, exp.seeds, exp.seed, eval_states, budget, int(jnp.max(budget)),
                                      parallel=exp.parallel_methods, vmap_methods=exp.vmap_methods, run_dir=run_dir, **exp.run_options())
     # The paper's values are for 16x16 maps; don't draw them beside other sizes.
-    figures = FIGURES if exp.size == 16 else {t: {k: v for k, v in f.items() if k != "reference"} for t, f in FIGURES.items()}
+    figures = common.figures_with_variants(FIGURES, names)
+    if exp.size != 16:
+        figures = {t: {k: v for k, v in f.items() if k != "reference"} for t, f in figures.items()}
     summary = common.write_outputs(run_dir, "gridworld", exp, results, time.time() - start, figures)
     if runs.is_primary():
         print_table(summary, with_paper=exp.size == 16)

@@ -9,6 +9,7 @@ from typing import Tuple
 import pytest
 
 from experiments import bitflip, gridworld
+from experiments import common as experiments_common  # tests name their argv lists common
 from hid_jax.cli import field, parse_config
 
 
@@ -60,6 +61,7 @@ def test_help_lists_every_option_with_default(capsys):
 
 
 @pytest.mark.parametrize("argv, word", [(["--methods", "nonsense"], "nonsense"), (["--episodes", "-5"], "episodes"),
+                                        (["--methods", "DQN[nope=1]"], "nope"), (["--methods", "DQN[epsilon=2.0]"], "epsilon"),
                                         (["--size", "3"], "size"), (["--hid-batch-size", "0"], "hid-batch-size"),
                                         (["--hid-lr", "0"], "hid-lr"), (["--average-outputs", "mean"], "average-outputs")])
 def test_gridworld_rejects_bad_options_before_compiling(argv, word):
@@ -146,6 +148,43 @@ def test_bitflip_vmapped_methods_match_separate_runs_and_resume(tmp_path):
     for name, r in full["methods"].items():
         for key in ("success_mean", "return_last100_mean", "env_steps"):
             assert resumed["methods"][name][key] == r[key], (name, key)
+    # a --methods variant of HER+0.10ID with the weight 0.01 is HER+0.01ID: it trains with its base
+    # as one program and gets HER+0.01ID's numbers, under its own name in the results and the figure
+    variant = "HER+0.10ID[hid_weight=0.01]"
+    swept = bitflip.main(common + ["--methods", f"HER+0.10ID,{variant}", "--frames", "1120",  # the last --methods wins
+                                   "--out", str(tmp_path / "variant")])
+    assert swept["methods"][variant]["trained_with"] == ["HER+0.10ID", variant]
+    for key in ("success_mean", "return_last100_mean"):
+        assert swept["methods"][variant][key] == pytest.approx(alone["methods"]["HER+0.01ID"][key], abs=1e-4), key
+    assert (tmp_path / "variant" / "methods" / f"{variant}.json").exists()
+    curves = json.loads((tmp_path / "variant" / "curves.json").read_text())
+    assert variant in json.dumps(curves)
+
+
+def test_method_variants_on_the_discrete_experiments():
+    """``--methods NAME[field=value;...]`` on GridWorld and BitFlip: the method's config with those
+    fields set last (over the experiment's options), refused when malformed or invalid."""
+    assert experiments_common.parse_variant("PCHID-5+HER[hid_lr=1e-3; k_max=3]") == ("PCHID-5+HER", {"hid_lr": 1e-3, "k_max": 3})
+    assert experiments_common.parse_variant("DQN") == ("DQN", {})
+    exp = gridworld.GridWorldExperiment(methods="fig3a,PCHID-5+HER[hid_lr=1e-3],DQN", hid_lr=5e-4)
+    assert gridworld.select(exp) == ["DQN", "DQN+HER", "PCHID-1+DQN", "PCHID-1+HER", "PCHID-5+HER",
+                                     "PCHID-5+HER[hid_lr=1e-3]"]
+    base, variant = (gridworld.method_config(n, exp) for n in ("PCHID-5+HER", "PCHID-5+HER[hid_lr=1e-3]"))
+    assert (base.hid_lr, variant.hid_lr) == (5e-4, 1e-3)
+    assert dataclasses.replace(variant, hid_lr=5e-4) == base
+    assert [[n for n, _ in g] for g in experiments_common.vmap_groups({"b": base, "v": variant})] == [["b", "v"]]
+    figures = experiments_common.figures_with_variants(gridworld.FIGURES, gridworld.select(exp))
+    assert figures["Fig 3a: comparison"]["methods"][-2:] == ["PCHID-5+HER", "PCHID-5+HER[hid_lr=1e-3]"]
+    assert "PCHID-5+HER[hid_lr=1e-3]" not in figures["Fig 3b: TEST functions"]["methods"]
+    bits = bitflip.BitFlipExperiment()
+    assert bitflip.method_config("HER+0.10ID[hid_weight=0.01]", bits) == bitflip.method_config("HER+0.01ID", bits)
+    for bad, match in (("DQN[nope=1]", r"has no field\(s\) \['nope'\]"), ("DQN[epsilon=2.0]", "epsilon"),
+                       ("Nope[lr=1.0]", "unknown method 'Nope'"), ("DQN[lr]", "not field=value"),
+                       ("DQN[lr=x]", "not a Python literal"), ("DQN[lr=1.0", "not NAME")):
+        with pytest.raises(ValueError, match=match):
+            gridworld.GridWorldExperiment(methods=bad).validate()
+    with pytest.raises(ValueError, match="nope"):
+        bitflip.BitFlipExperiment(methods="HER[nope=1]").validate()
 
 
 def test_gridworld_hid_options_reach_the_method_configs():

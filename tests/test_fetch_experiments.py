@@ -154,8 +154,8 @@ def test_method_variants_set_fields_last_and_group_with_their_base():
     configs = {n: fc.method_config(methods[n], exp) for n in fc.select(exp, methods, {})}
     assert [[n for n, _ in g] for g in common.vmap_groups(configs)] == [
         ["PEHID", "PEHID[hid_weight=0.1;actor_lr=5e-4]"], ["DDPG+HER"]]
-    assert fc.with_variants_listed(["DDPG+HER", "PEHID"], list(configs)) == [
-        "DDPG+HER", "PEHID", "PEHID[hid_weight=0.1;actor_lr=5e-4]"]
+    assert common.figures_with_variants({"t": {"methods": ["DDPG+HER", "PEHID"]}}, list(configs)) == {
+        "t": {"methods": ["DDPG+HER", "PEHID", "PEHID[hid_weight=0.1;actor_lr=5e-4]"]}}
     for bad, match in (("PEHID[hid_weight]", "not field=value"), ("Nope[k_max=2]", "unknown method 'Nope'"),
                        ("PEHID[k_max=2", "not NAME"), ("PEHID[k_max=[1]]", "not NAME")):
         with pytest.raises(ValueError, match=match):
