@@ -251,7 +251,9 @@ JOBS
       # more than a call's 600 s at 3 seeds.
       # A cold 3-seed PEHID compile can take a call's first ~300 s (session 35), so a run may stop at
       # the limit (a checkpoint is saved on SIGTERM): FETCH_RESUME=1 in the next call, on the same warm
-      # machine (it is given back 30 s after a call), continues each named run that has one.
+      # machine (it is given back 30 s after a call), continues each named run that has one.  The
+      # checkpoint is written once the chunk in flight ends, so FETCH_GRACE (seconds from SIGTERM to
+      # SIGKILL, default 20) must outlast a chunk: e.g. FETCH_LIMIT=450 FETCH_GRACE=130 for ~100 s chunks.
       mkdir -p /tmp/fetch_race
       while IFS='|' read -r name opts; do
         [ -z "$name" ] && continue
@@ -263,7 +265,7 @@ JOBS
           [ -d "/tmp/fetch_race/$name/checkpoints" ] || { echo "FETCH_RESUME: no checkpoint of $name here"; continue; }
           run_args=(--resume "/tmp/fetch_race/$name")
         fi
-        ( XLA_PYTHON_CLIENT_PREALLOCATE=false timeout -k 20 "${FETCH_LIMIT:-540}" python3 -m "experiments.fetch_${FETCH_TASK:-push}" \
+        ( XLA_PYTHON_CLIENT_PREALLOCATE=false timeout -k "${FETCH_GRACE:-20}" "${FETCH_LIMIT:-540}" python3 -m "experiments.fetch_${FETCH_TASK:-push}" \
             "${run_args[@]}" 2>&1 \
             | grep --line-buffered -v -i -E "warning|warp" >> "$out/$name.log"; echo "rc=${PIPESTATUS[0]}" >> "$out/$name.log" ) &
       done <<< "${FETCH_RUNS:?name|options lines}"
