@@ -105,10 +105,10 @@ def seed_keys(seed: int, seeds: int) -> jax.Array:
     return jax.random.split(jax.random.key(seed), seeds)
 
 
-def parse_variant(name: str) -> Tuple[str, Dict[str, Any]]:
+def parse_variant(name: str, methods: Optional[Mapping[str, Any]] = None) -> Tuple[str, Dict[str, Any]]:
     """``NAME[field=value;...]`` (a ``--methods`` variant: method NAME with those config fields set
     last) as ``(NAME, {field: value})``, values read as Python literals; a plain name as
-    ``(name, {})``.  ValueError for a malformed one."""
+    ``(name, {})``.  ValueError for a malformed one, or a NAME not in ``methods`` where given."""
     if "[" not in name and "]" not in name:
         return name, {}
     base, _, rest = name.partition("[")
@@ -123,7 +123,10 @@ def parse_variant(name: str) -> Tuple[str, Dict[str, Any]]:
             fields[field_name] = ast.literal_eval(value)
         except (ValueError, SyntaxError):
             raise ValueError(f"--methods: {name!r}: {value!r} is not a Python literal") from None
-    return base.strip(), fields
+    base = base.strip()
+    if methods is not None and base not in methods:
+        raise ValueError(f"--methods: {name!r}: unknown method {base!r}; methods are {list(methods)}")
+    return base, fields
 
 
 def select_methods(requested: str, methods: Mapping[str, Any], figures: Mapping[str, Sequence[str]]) -> list:
@@ -131,10 +134,7 @@ def select_methods(requested: str, methods: Mapping[str, Any], figures: Mapping[
     of a method (:func:`parse_variant`), comma-separated."""
     names: list = []
     for part in [p.strip() for p in requested.split(",") if p.strip()]:
-        base, fields = parse_variant(part)
-        if fields:
-            if base not in methods:
-                raise ValueError(f"--methods: {part!r}: unknown method {base!r}; methods are {list(methods)}")
+        if parse_variant(part, methods)[1]:
             chosen = [part]
         elif part == "all":
             chosen = list(methods)

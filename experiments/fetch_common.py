@@ -153,12 +153,9 @@ def with_variants(requested: str, methods: Mapping[str, Method]) -> Dict[str, Me
     ``VMAPPABLE`` fields trains with it as one program: a hyperparameter sweep from the command line."""
     out = dict(methods)
     for part in (p.strip() for p in requested.split(",")):
-        base, fixed = common.parse_variant(part)
-        if not fixed:
-            continue
-        if base not in methods:
-            raise ValueError(f"--methods: {part!r}: unknown method {base!r}; methods are {list(methods)}")
-        out[part] = dataclasses.replace(methods[base], fixed={**methods[base].fixed, **fixed})
+        base, fixed = common.parse_variant(part, methods)
+        if fixed:
+            out[part] = dataclasses.replace(methods[base], fixed={**methods[base].fixed, **fixed})
     return out
 
 
