@@ -128,7 +128,7 @@ def main(argv=None) -> dict:
     refs = FIGURES["Fig 1a: HER + inverse dynamics"]["reference"]
     runs.say(f"{'method':16s} {'return(last100)':>18s} {'paper':>7s} {'eval success':>16s} {'wall s':>7s}")
     for name, r in summary["methods"].items():
-        paper = f"{refs[name]:.2f}" if name in refs else "-"
+        paper = common.paper_value(refs, name)[1]
         runs.say(f"{name:16s} {r['return_last100_mean']:9.2f} +- {r['return_last100_std']:5.2f} {paper:>7s} "
                  f"{r['success_mean']:8.3f} +- {r['success_std']:.3f} {r['wall_clock_s']:7.1f}")
     runs.say(f"results in {run_dir}")

@@ -151,6 +151,18 @@ def select_methods(requested: str, methods: Mapping[str, Any], figures: Mapping[
     return names
 
 
+def paper_value(paper: Mapping[str, Any], name: str) -> Tuple[Any, str]:
+    """The paper's value for method ``name`` and how a table shows it: a variant ``NAME[...]``
+    gets NAME's value, labelled "(NAME)"; ``(None, "-")`` where the paper has none."""
+    base = parse_variant(name)[0]
+    key = name if name in paper else base
+    if key not in paper:
+        return None, "-"
+    value = paper[key]
+    shown = f"{value:.2f}" if isinstance(value, float) else str(value)
+    return value, shown if key == name else f"{shown} ({base})"
+
+
 def with_variant_fields(config: Any, name: str) -> Any:
     """``config`` (a dataclass) with the fields of the ``--methods`` variant ``name`` set; ``config``
     itself for a plain name.  ValueError for a field the config lacks."""

@@ -463,13 +463,12 @@ def main(task: str, experiment: str, methods: Mapping[str, Method], figure_keys:
     at_paper_budget = paper_steps is not None and exp.steps == paper_steps
     rows = []
     for name, r in results.items():
-        ref = paper.get(name)
+        ref, shown = common.paper_value(paper, name)  # a variant NAME[...]: NAME's, so labelled
         r["family"] = methods[name].family
         if ref is not None:
             r["paper"] = ref
         row = {"method": name, "family": methods[name].family,
-               "success (ours)": f"{r['success_mean']:.2f} ± {r['success_std']:.2f}",
-               "paper": ("-" if ref is None else (f"{ref:.2f}" if isinstance(ref, float) else ref)),
+               "success (ours)": f"{r['success_mean']:.2f} ± {r['success_std']:.2f}", "paper": shown,
                "seeds": r["seeds"], "env steps": r["env_steps"], "wall-clock s": f"{r['wall_clock_s']:.0f}"}
         first = first_reaching(r, SUCCESS_TARGET)
         r[f"first_success_{SUCCESS_TARGET}"] = first

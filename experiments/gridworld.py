@@ -189,7 +189,7 @@ def print_table(summary: dict, with_paper: bool = True) -> None:
     print(f"{'method':28s} {'success':>16s} {'paper':>6s} {'TEST acc':>8s} {'K':>4s} {'wall s':>7s}")
     for name, r in summary["methods"].items():
         acc = f"{r['test_accuracy']:.3f}" if "test_accuracy" in r else "-"
-        paper = f"{refs[name]:.2f}" if name in refs else "-"
+        paper = common.paper_value(refs, name)[1]
         print(f"{name:28s} {r['success_mean']:8.3f} +- {r['success_std']:.3f} {paper:>6s} {acc:>8s} "
               f"{r['final_k_mean']:4.1f} {r['wall_clock_s']:7.1f}")
 

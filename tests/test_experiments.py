@@ -215,6 +215,12 @@ def test_gridworld_table_shows_the_paper_only_for_16x16(capsys):
                                        "wall_clock_s": 3.0}}}
     gridworld.print_table(summary, with_paper=True)
     assert " 0.38 " in capsys.readouterr().out
+    # a --methods variant is shown beside its base method's value, labelled with the base
+    gridworld.print_table({"methods": {"DQN+HER[lr=3e-4]": summary["methods"]["DQN+HER"]}}, with_paper=True)
+    assert " 0.38 (DQN+HER) " in capsys.readouterr().out
+    assert experiments_common.paper_value({"PEHID": 0.38}, "PEHID[hid_weight=0.1]") == (0.38, "0.38 (PEHID)")
+    assert experiments_common.paper_value({"PEHID": 0.38}, "PEHID") == (0.38, "0.38")
+    assert experiments_common.paper_value({"PPO": "stays ~0.14"}, "PCHID") == (None, "-")
     gridworld.print_table(summary, with_paper=False)
     row = capsys.readouterr().out.splitlines()[1]
     assert "0.38" not in row and row.split()[4] == "-"
