@@ -10,7 +10,10 @@ A method is a config, as in :mod:`hid_jax.discrete`: ``rl`` in {"ddpg", "none"},
 and when both RL and HID are on ``combine``:
 
 * ``"joint"``: one actor network, trained by the DDPG actor loss plus
-  ``hid_weight`` times the HID MSE on HID pairs;
+  ``hid_weight`` times the HID MSE on HID pairs (``joint_update="sum"``: one Adam step on the
+  sum), or by the DDPG actor step followed by a HID MSE step of its own Adam with learning rate
+  ``hid_lr * hid_weight`` (``"alternate"``: the authors' FetchReach joint training, and
+  :mod:`hid_jax.ppo`'s; the HID step's size then does not depend on the two losses' scales);
 * ``"average"``: a separate HID network; the agent acts with
   ``(1 - hid_weight) * actor + hid_weight * hid``.
 
@@ -73,6 +76,7 @@ RL_CHOICES = ("ddpg", "none")
 HID_CHOICES = ("none", "pchid", "pehid")
 TEST_CHOICES = ("interaction", "ground_truth", "one_step")
 COMBINE_CHOICES = ("joint", "average")
+JOINT_UPDATES = ("sum", "alternate")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -88,6 +92,7 @@ class ContinuousConfig(MethodFlags):
     k_max: int = 1
     combine: str = "joint"
     hid_weight: float = 1.0  # joint: weight of the HID loss; average: weight w of the HID action
+    joint_update: str = "sum"  # joint: one step on actor + hid_weight * HID loss, or "alternate" (above)
     # --- data
     num_envs: int = 38  # episodes collected per iteration (baselines: 2 rollouts x 19 workers)
     num_iterations: int = 500
@@ -143,6 +148,11 @@ class ContinuousConfig(MethodFlags):
                 bad(f, "must be in [0, 1)")
         if not 0.0 <= self.random_eps <= 1.0:
             bad("random_eps", "must be in [0, 1]")
+        if self.joint_update not in JOINT_UPDATES:
+            bad("joint_update", f"must be one of {JOINT_UPDATES}")
+        if self.joint_update == "alternate" and not self.shared_network:
+            bad("joint_update", "'alternate' alternates the steps of one shared actor: it needs rl='ddpg', "
+                                "hid != 'none' and combine='joint'")
         if self.combine == "average" and not 0.0 <= self.hid_weight <= 1.0:
             bad("hid_weight", "must be in [0, 1] with combine='average' (it mixes the two actions)")
         for f in ("actor_lr", "critic_lr", "hid_lr", "norm_clip", "norm_eps"):
@@ -257,7 +267,7 @@ class Runner:
     critic_target: Any
     critic_opt: Any
     hid_params: Any
-    hid_opt: Any
+    hid_opt: Any  # over hid_params, or over the actor with joint_update="alternate"
     obs_norm: Normalizer
     goal_norm: Normalizer
     replay: Any
@@ -289,7 +299,12 @@ def make_train(env: GoalEnv, config: ContinuousConfig, eval_key: Optional[jax.Ar
 
     actor_net = Actor(action_dim, tuple(c.hidden))
     critic_net = Critic(tuple(c.hidden))
-    actor_tx, critic_tx, hid_tx = optax.adam(c.actor_lr), optax.adam(c.critic_lr), optax.adam(c.hid_lr)
+    alternate = c.shared_network and c.joint_update == "alternate"
+    summed = c.shared_network and not alternate  # the HID loss inside the actor loss
+    actor_tx, critic_tx = optax.adam(c.actor_lr), optax.adam(c.critic_lr)
+    # alternate: the HID steps of the shared actor, hid_weight scaling their learning rate (Adam
+    # normalises a gradient's scale, so a weight on the loss would not change the step)
+    hid_tx = optax.adam(c.hid_lr * c.hid_weight if alternate else c.hid_lr)
     pchid = c.hid == "pchid"
     num_slots = c.k_max if pchid else 1
     replay_episodes = max(c.replay_transitions // t_len, c.num_envs)
@@ -359,7 +374,7 @@ def make_train(env: GoalEnv, config: ContinuousConfig, eval_key: Optional[jax.Ar
             critic_target=critic,
             critic_opt=critic_tx.init(critic) if c.uses_rl else None,
             hid_params=hid_params,
-            hid_opt=hid_tx.init(hid_params) if hid_params is not None else None,
+            hid_opt=hid_tx.init(actor if alternate else hid_params) if (alternate or hid_params is not None) else None,
             obs_norm=obs_norm,
             goal_norm=goal_norm,
             replay=replay.episode_replay_init(example_eps, replay_episodes) if c.uses_rl else None,
@@ -400,11 +415,11 @@ def make_train(env: GoalEnv, config: ContinuousConfig, eval_key: Optional[jax.Ar
     def actor_loss_fn(actor, critic, x, hid_x, hid_u, hid_valid):
         # One call of the actor on [RL batch (, HID batch)]: fewer, larger kernels.
         b = x.shape[0]
-        both = jnp.concatenate([x, hid_x]) if c.shared_network else x
+        both = jnp.concatenate([x, hid_x]) if summed else x
         out = actor_net.apply(actor, both)
         pi = out[:b]
         rl = losses.actor_loss(critic_net.apply(critic, x, pi), pi, c.action_l2)
-        hid_loss = losses.hid_mse(out[b:], hid_u, hid_valid) if c.shared_network else jnp.zeros(())
+        hid_loss = losses.hid_mse(out[b:], hid_u, hid_valid) if summed else jnp.zeros(())
         return rl + c.hid_weight * hid_loss, (rl, hid_loss)
 
     def hid_loss_fn(hid_params, x, u, valid):
@@ -430,7 +445,7 @@ def make_train(env: GoalEnv, config: ContinuousConfig, eval_key: Optional[jax.Ar
             (c_loss, q_mean), c_grads = jax.value_and_grad(critic_loss_fn, has_aux=True)(
                 runner.critic, runner, x, u, batch.reward, batch.terminal, next_x)
             # Both gradients at the pre-update parameters, as baselines does.
-            args = (hid_x, hid_u, valid) if c.shared_network else (x, u, jnp.zeros(x.shape[:1], bool))
+            args = (hid_x, hid_u, valid) if summed else (x, u, jnp.zeros(x.shape[:1], bool))
             (_, (a_loss, joint_hid)), a_grads = jax.value_and_grad(actor_loss_fn, has_aux=True)(
                 runner.actor, runner.critic, x, *args)
             updates, critic_opt = critic_tx.update(c_grads, runner.critic_opt, runner.critic)
@@ -438,6 +453,10 @@ def make_train(env: GoalEnv, config: ContinuousConfig, eval_key: Optional[jax.Ar
             updates, actor_opt = actor_tx.update(a_grads, runner.actor_opt, runner.actor)
             actor = optax.apply_updates(runner.actor, updates)
             runner = runner.replace(actor=actor, actor_opt=actor_opt, critic=critic, critic_opt=critic_opt)
+            if alternate:  # then the HID step, on the actor the DDPG step just made
+                joint_hid, grads = jax.value_and_grad(hid_loss_fn)(runner.actor, hid_x, hid_u, valid)
+                updates, hid_opt = hid_tx.update(grads, runner.hid_opt, runner.actor)
+                runner = runner.replace(actor=optax.apply_updates(runner.actor, updates), hid_opt=hid_opt)
             due = (runner.gradient_steps + 1) % c.target_update_every == 0
             runner = runner.replace(actor_target=polyak_update(due, runner.actor_target, runner.actor),
                                     critic_target=polyak_update(due, runner.critic_target, runner.critic))

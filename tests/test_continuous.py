@@ -9,7 +9,7 @@ import pytest
 
 import envs
 from hid_jax import hid as hidlib
-from hid_jax import losses
+from hid_jax import losses, sweep
 from hid_jax.continuous import (ContinuousConfig, make_train, normalize, normalizer_init, normalizer_std,
                                 normalizer_update, run)
 from hid_jax.losses import actor_loss, critic_loss, critic_targets
@@ -31,6 +31,8 @@ METHODS = {  # name -> (config, iterations)
     "PCHID-3 interaction": (dict(rl="none", hid="pchid", k_max=3, test="interaction", k_growth_window=20), 100),
     "HER+PEHID joint": (dict(HER, hid="pehid", k_max=3, combine="joint", hid_weight=0.1), 200),
     "HER+PEHID average": (dict(HER, hid="pehid", k_max=3, combine="average", hid_weight=0.5), 200),
+    "HER+PEHID joint alternate": (dict(HER, hid="pehid", k_max=3, combine="joint", hid_weight=0.5,
+                                       joint_update="alternate"), 200),
 }
 
 
@@ -309,11 +311,39 @@ def test_chunk_does_not_retrace(point):
     (dict(hid="pehid", combine="average", hid_weight=2.0), "hid_weight"), (dict(noise_eps=-0.1), "noise_eps"),
     (dict(batch_size=0), "batch_size"), (dict(hidden=()), "hidden"), (dict(actor_lr=0.0), "actor_lr"),
     (dict(target_update_every=0), "target_update_every"), (dict(hid="pehid", test_fraction=0.0), "test_fraction"),
-    (dict(hid="pchid", hid_sampling="k"), "hid_sampling"),
+    (dict(hid="pchid", hid_sampling="k"), "hid_sampling"), (dict(joint_update="both"), "joint_update"),
+    (dict(her_prob=0.8, joint_update="alternate"), "joint_update"),
+    (dict(hid="pehid", combine="average", joint_update="alternate"), "joint_update"),
 ])
 def test_bad_config_names_the_field(point, bad, field):
     with pytest.raises(ValueError, match=field):
         make_train(point, ContinuousConfig(**bad))
+
+
+def test_alternate_joint_update_is_a_hid_adam_step_after_the_ddpg_step(point):
+    """``joint_update="alternate"``: the DDPG step, then a HID step of its own Adam, learning rate
+    hid_lr * hid_weight, on the same actor.  Against weight 0 (the DDPG step alone, bit for bit the
+    same), one gradient step moves the critic not at all and each actor weight by at most that
+    rate: a first Adam step is lr * g / (|g| + eps).  Two weights vmapped equal separate runs."""
+    def config(w):
+        return ContinuousConfig(**{**BASE, "num_iterations": 1, "eval_every": 1, "updates_per_iteration": 1},
+                                **HER, hid="pehid", k_max=3, combine="joint", joint_update="alternate", hid_weight=w)
+    lr = config(0.5).hid_lr * 0.5
+    key = jax.random.key(2)
+    ddpg_only, _ = make_train(point, config(0.0)).chunk(make_train(point, config(0.0)).init(key))
+    both, metrics = make_train(point, config(0.5)).chunk(make_train(point, config(0.5)).init(key))
+    assert float(jnp.sum(metrics["train"]["accepted_per_k"])) > 0  # the HID step had pairs
+    chex.assert_trees_all_equal(both.critic, ddpg_only.critic)
+    moved = np.concatenate([np.abs(np.ravel(a - b)) for a, b in zip(jax.tree.leaves(both.actor),
+                                                                     jax.tree.leaves(ddpg_only.actor))])
+    assert moved.max() <= lr * (1 + 1e-4), (moved.max(), lr)
+    assert np.mean(moved > 0.5 * lr) > 0.5  # most weights took a near-full-size step
+    configs = [config(0.5), config(0.1)]
+    keys = jax.random.split(jax.random.key(0), 2)
+    _, stacked = run(sweep.vmap_configs(lambda c: make_train(point, c), configs), keys)
+    for got, c in zip(sweep.split(stacked, 2), configs):
+        _, alone = run(make_train(point, c), keys)
+        np.testing.assert_allclose(got["train"]["hid_loss"], alone["train"]["hid_loss"], rtol=2e-4, atol=1e-6)
 
 
 def test_needs_a_box_action_space():
