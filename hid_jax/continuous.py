@@ -363,6 +363,7 @@ def make_train(env: GoalEnv, config: ContinuousConfig, eval_key: Optional[jax.Ar
         critic = critic_net.init(k_critic, x, u) if c.uses_rl else None
         hid_params = actor_net.init(k_hid, x) if (c.uses_hid and not c.shared_network) else None
         obs_norm, goal_norm = normalizer_init(obs_dim), normalizer_init(goal_dim)
+        hid_trained = actor if alternate else hid_params  # what the HID steps' Adam moves, if any
         # Shapes only (jax.eval_shape): an env rollout traced here would cost an MJX compile.
         example_eps = jax.eval_shape(
             lambda k: collect_episodes(env, behaviour, (actor, hid_params, obs_norm, goal_norm), k, 1), k_ep)
@@ -374,7 +375,7 @@ def make_train(env: GoalEnv, config: ContinuousConfig, eval_key: Optional[jax.Ar
             critic_target=critic,
             critic_opt=critic_tx.init(critic) if c.uses_rl else None,
             hid_params=hid_params,
-            hid_opt=hid_tx.init(actor if alternate else hid_params) if (alternate or hid_params is not None) else None,
+            hid_opt=hid_tx.init(hid_trained) if hid_trained is not None else None,
             obs_norm=obs_norm,
             goal_norm=goal_norm,
             replay=replay.episode_replay_init(example_eps, replay_episodes) if c.uses_rl else None,
