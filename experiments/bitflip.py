@@ -101,14 +101,15 @@ def select(exp: BitFlipExperiment) -> list:
 
 def method_config(name: str, exp: BitFlipExperiment) -> DiscreteConfig:
     """The trainer config of method (or ``--methods`` variant) ``name`` under the experiment's options."""
+    base, variant_fields = common.parse_variant(name)
     per_iteration = exp.envs_per_iteration * exp.steps_per_episode
     return common.with_variant_fields(DiscreteConfig(
         num_envs=exp.envs_per_iteration, num_iterations=exp.iterations, eval_every=exp.eval_every,
         updates_per_iteration=max(1, round(per_iteration * exp.update_ratio)),
         gamma=exp.gamma, lr=1e-3, batch_size=128, epsilon=exp.epsilon, target_update_every=100,
         replay_transitions=10_000, hid_lr=1e-3, hid_batch_size=500, hid_buffer_size=50_000,
-        hidden=(exp.hidden,), **METHODS[common.parse_variant(name)[0]],
-    ), name)
+        hidden=(exp.hidden,), **METHODS[base],
+    ), variant_fields)
 
 
 def main(argv=None) -> dict:

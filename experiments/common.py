@@ -163,10 +163,9 @@ def paper_value(paper: Mapping[str, Any], name: str) -> Tuple[Any, str]:
     return value, shown if key == name else f"{shown} ({base})"
 
 
-def with_variant_fields(config: Any, name: str) -> Any:
-    """``config`` (a dataclass) with the fields of the ``--methods`` variant ``name`` set; ``config``
-    itself for a plain name.  ValueError for a field the config lacks."""
-    _, fields = parse_variant(name)
+def with_variant_fields(config: Any, fields: Mapping[str, Any]) -> Any:
+    """``config`` (a dataclass) with a ``--methods`` variant's ``fields`` set (:func:`parse_variant`);
+    ``config`` itself for none.  ValueError for a field the config lacks."""
     unknown = sorted(set(fields) - {f.name for f in dataclasses.fields(config)})
     if unknown:
         raise ValueError(f"{type(config).__name__} has no field(s) {unknown} (--methods variant)")

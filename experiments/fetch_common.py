@@ -261,13 +261,10 @@ def method_config(method: Method, exp: FetchExperiment) -> Any:
                       **exp.curriculum())
         if values.get("rl") != "none" and values.get("combine", "joint") == "joint":
             values["hid_weight"] = exp.hid_weight
-    values.update(method.fixed)
-    names = {f.name for f in dataclasses.fields(cls)}
-    unknown = sorted(set(values) - names)
+    unknown = sorted(set(values) - {f.name for f in dataclasses.fields(cls)})
     if unknown:
-        where = "--methods variant" if set(unknown) <= set(method.fixed) else "method table of experiments/fetch_common.py"
-        raise ValueError(f"{cls.__name__} has no field(s) {unknown} ({where})")
-    config = cls(**values)
+        raise ValueError(f"{cls.__name__} has no field(s) {unknown} (method table of experiments/fetch_common.py)")
+    config = common.with_variant_fields(cls(**values), method.fixed)  # set last, over the options too
     config.validate()
     return config
 

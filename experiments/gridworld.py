@@ -142,7 +142,8 @@ def select(exp: GridWorldExperiment) -> list:
 
 def method_config(name: str, exp: GridWorldExperiment) -> DiscreteConfig:
     """The trainer config of method (or ``--methods`` variant) ``name`` under the experiment's options."""
-    overrides = dict(METHODS[common.parse_variant(name)[0]])
+    base, variant_fields = common.parse_variant(name)
+    overrides = dict(METHODS[base])
     if overrides.get("rl") == "none":
         overrides["epsilon"] = exp.hid_epsilon
     iterations = exp.episodes // exp.envs_per_iteration
@@ -154,7 +155,7 @@ def method_config(name: str, exp: GridWorldExperiment) -> DiscreteConfig:
         hid_lr=exp.hid_lr, hid_batch_size=exp.hid_batch_size, hid_buffer_size=50_000, hid_sampling=exp.hid_sampling,
         average_outputs=exp.average_outputs, test_policy=exp.test_policy, rnd_input=exp.rnd_input,
         **exp.curriculum(), **overrides,
-    ), name)
+    ), variant_fields)
 
 
 def main(argv=None) -> dict:

@@ -91,7 +91,7 @@ class ContinuousConfig(MethodFlags):
     effect_tolerance: float = 0.0  # > 0: keep a pair only if a_t moved its end >= this (hid.action_effect_test)
     k_max: int = 1
     combine: str = "joint"
-    hid_weight: float = 1.0  # joint: weight of the HID loss; average: weight w of the HID action
+    hid_weight: float = 1.0  # joint: weight of the HID loss ("alternate": of its step's rate); average: w
     joint_update: str = "sum"  # joint: one step on actor + hid_weight * HID loss, or "alternate" (above)
     # --- data
     num_envs: int = 38  # episodes collected per iteration (baselines: 2 rollouts x 19 workers)

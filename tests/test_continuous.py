@@ -330,8 +330,9 @@ def test_alternate_joint_update_is_a_hid_adam_step_after_the_ddpg_step(point):
                                 **HER, hid="pehid", k_max=3, combine="joint", joint_update="alternate", hid_weight=w)
     lr = config(0.5).hid_lr * 0.5
     key = jax.random.key(2)
-    ddpg_only, _ = make_train(point, config(0.0)).chunk(make_train(point, config(0.0)).init(key))
-    both, metrics = make_train(point, config(0.5)).chunk(make_train(point, config(0.5)).init(key))
+    ddpg_trainer, both_trainer = make_train(point, config(0.0)), make_train(point, config(0.5))
+    ddpg_only, _ = ddpg_trainer.chunk(ddpg_trainer.init(key))
+    both, metrics = both_trainer.chunk(both_trainer.init(key))
     assert float(jnp.sum(metrics["train"]["accepted_per_k"])) > 0  # the HID step had pairs
     chex.assert_trees_all_equal(both.critic, ddpg_only.critic)
     moved = np.concatenate([np.abs(np.ravel(a - b)) for a, b in zip(jax.tree.leaves(both.actor),
