@@ -42,6 +42,11 @@ from hid_jax import parallel
 
 FINGERPRINT_FILE = "config.json"
 FORMAT = 1
+# orbax-checkpoint finalises a save by globbing the step folder's path for OCDBT's per-process
+# files; under a path holding a glob character (e.g. a folder named ``PEHID[hid_weight=0.1]``)
+# the glob finds nothing, the merge is skipped with a warning, and the saved checkpoint cannot be
+# read back.  Such paths are refused up front.
+GLOB_CHARACTERS = "[]*?"
 
 
 class CheckpointError(Exception):
@@ -65,9 +70,23 @@ class Checkpointing:
     async_save: bool = True
 
     def __post_init__(self):
+        problem = glob_problem(self.directory)
+        if problem:
+            raise ValueError(f"Checkpointing.directory: {problem}")
         for name in ("every", "keep"):
             if not isinstance(getattr(self, name), int) or getattr(self, name) < 1:
                 raise ValueError(f"Checkpointing.{name} must be an int >= 1, got {getattr(self, name)!r}")
+
+
+def glob_problem(directory) -> Optional[str]:
+    """Why orbax could not checkpoint under ``directory`` (made absolute), or None: it holds a
+    character of GLOB_CHARACTERS."""
+    path = str(Path(directory).absolute())
+    found = sorted({c for c in path if c in GLOB_CHARACTERS})
+    if not found:
+        return None
+    return (f"{path} holds {' '.join(found)}: orbax-checkpoint globs the checkpoint path when it saves, so "
+            f"checkpoints under it could not be read back; use a path without {' '.join(GLOB_CHARACTERS)}")
 
 
 def env_fingerprint(env) -> Dict[str, Any]:

@@ -91,11 +91,14 @@ def _agree(problem: Optional[str], what: str) -> Optional[str]:
 
 def _run_dir_problem(path: Path, overwrite: bool, resume: bool) -> Optional[str]:
     """Why ``path`` can't be used as asked (None: it can); reads, never writes."""
+    from hid_jax import checkpoint
+
+    glob = checkpoint.glob_problem(path)
+    if glob:
+        return f"run folder {glob}"
     if overwrite and resume:
         return "--overwrite and --resume exclude each other (overwrite starts afresh, resume continues)"
     if resume:
-        from hid_jax import checkpoint
-
         if not (path / CONFIG_FILE).is_file():
             return f"cannot resume {path}: it is not a run folder (no {CONFIG_FILE})"
         ckpts = path / CHECKPOINTS
@@ -157,8 +160,13 @@ def load_config(run_dir: Path) -> Dict[str, Any]:
 
 
 def checkpoint_dir(run_dir: Path, method: str) -> Path:
-    """Where a method's checkpoints live: ``RUN_DIR/checkpoints/<method, file-safe>``."""
-    return Path(run_dir) / CHECKPOINTS / safe_name(method)
+    """Where a method's checkpoints live: ``RUN_DIR/checkpoints/<method, file-safe>``, a variant's
+    brackets as parentheses (``PEHID[hid_weight=0.1]`` -> ``PEHID(hid_weight=0.1)``): orbax cannot
+    save under a path with glob characters (:data:`hid_jax.checkpoint.GLOB_CHARACTERS`)."""
+    return Path(run_dir) / CHECKPOINTS / safe_name(method).translate(_GLOB_FREE)
+
+
+_GLOB_FREE = str.maketrans({"[": "(", "]": ")", "*": "_", "?": "_"})
 
 
 def group_checkpoint_dir(run_dir: Path, methods: Sequence[str]) -> Path:

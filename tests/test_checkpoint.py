@@ -120,6 +120,23 @@ def test_finished_run_extends_and_keeps_last_few(tiny, reference, tmp_path):
     assert_same(resume_job.flat(metrics2), reference[1])
 
 
+def test_a_method_variant_checkpoints_and_resumes(tiny, reference, tmp_path):
+    """A variant's checkpoint folder has no glob characters (orbax globs the path when it saves, and
+    a save under ``X[a=1]`` could not be read back): its brackets become parentheses and the run
+    resumes into the uninterrupted one.  A folder with glob characters is refused by name."""
+    env, trainer, keys = tiny
+    directory = runs.checkpoint_dir(tmp_path, 'PEHID[joint_update="alternate"; k_max=3] + X*?')
+    assert directory.name == 'PEHID(joint_update="alternate";_k_max=3)_+_X__'
+    assert checkpoint.glob_problem(directory) is None
+    training.run(shorter(trainer, 3), keys, checkpoint=spec(directory, env))
+    runner, metrics = training.run(trainer, keys, checkpoint=spec(directory, env, resume=True))
+    assert_same(resume_job.flat(runner), reference[0])
+    assert_same(resume_job.flat(metrics), reference[1])
+    for bad in ("PEHID[hid_weight=0.1]", "runs/*", "a?b"):
+        with pytest.raises(ValueError, match=r"Checkpointing.directory: .* holds .*orbax-checkpoint globs"):
+            Checkpointing(tmp_path / bad)
+
+
 def test_compile_apart_resumes_into_the_same_run(tiny, reference, tmp_path):
     """Chunks compiled apart (training.compiled_apart), saved, resumed apart: the uninterrupted
     one-program run, bit for bit; a trainer without iteration parts is refused by name."""
@@ -299,6 +316,9 @@ def test_run_dir_rules(tmp_path, capsys):
     assert not (run / "checkpoints").exists() and not (run / "metrics.jsonl").exists()
     assert not (run / "config.json").exists()
     assert (run / "keep.txt").exists()  # --overwrite deletes only what the project writes
+    with pytest.raises(SystemExit) as e:
+        runs.prepare_run_dir(str(tmp_path / "sweep[1]"), overwrite=False)
+    assert e.value.code == 2 and "run folder" in capsys.readouterr().err and not (tmp_path / "sweep[1]").exists()
     with pytest.raises(SystemExit) as e, runs.exit_codes():
         raise CheckpointError("broken")
     assert e.value.code == 2 and "error: broken" in capsys.readouterr().err
