@@ -318,7 +318,8 @@ def test_run_dir_rules(tmp_path, capsys):
     assert (run / "keep.txt").exists()  # --overwrite deletes only what the project writes
     with pytest.raises(SystemExit) as e:
         runs.prepare_run_dir(str(tmp_path / "sweep[1]"), overwrite=False)
-    assert e.value.code == 2 and "run folder" in capsys.readouterr().err and not (tmp_path / "sweep[1]").exists()
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and "sweep[1] holds [ ]: orbax-checkpoint globs" in err and not (tmp_path / "sweep[1]").exists()
     with pytest.raises(SystemExit) as e, runs.exit_codes():
         raise CheckpointError("broken")
     assert e.value.code == 2 and "error: broken" in capsys.readouterr().err
