@@ -45,8 +45,10 @@ FORMAT = 1
 # orbax-checkpoint finalises a save by globbing the step folder's path for OCDBT's per-process
 # files; under a path holding a glob character (e.g. a folder named ``PEHID[hid_weight=0.1]``)
 # the glob finds nothing, the merge is skipped with a warning, and the saved checkpoint cannot be
-# read back.  Such paths are refused up front.
-GLOB_CHARACTERS = "[]*?"
+# read back.  Such paths are refused up front; a method's checkpoint folder (runs.checkpoint_dir)
+# writes each of them as its replacement here.
+GLOB_REPLACEMENTS = {"[": "(", "]": ")", "*": "_", "?": "_"}
+GLOB_CHARACTERS = "".join(GLOB_REPLACEMENTS)
 
 
 class CheckpointError(Exception):

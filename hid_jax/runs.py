@@ -41,7 +41,7 @@ from typing import Any, Dict, Iterable, List, Mapping, Optional, Sequence
 import jax
 import numpy as np
 
-from hid_jax import parallel
+from hid_jax import checkpoint, parallel
 from hid_jax.hid import pooled_test_quality
 
 
@@ -91,8 +91,6 @@ def _agree(problem: Optional[str], what: str) -> Optional[str]:
 
 def _run_dir_problem(path: Path, overwrite: bool, resume: bool) -> Optional[str]:
     """Why ``path`` can't be used as asked (None: it can); reads, never writes."""
-    from hid_jax import checkpoint
-
     glob = checkpoint.glob_problem(path)
     if glob:
         return f"run folder {glob}"
@@ -162,11 +160,8 @@ def load_config(run_dir: Path) -> Dict[str, Any]:
 def checkpoint_dir(run_dir: Path, method: str) -> Path:
     """Where a method's checkpoints live: ``RUN_DIR/checkpoints/<method, file-safe>``, a variant's
     brackets as parentheses (``PEHID[hid_weight=0.1]`` -> ``PEHID(hid_weight=0.1)``): orbax cannot
-    save under a path with glob characters (:data:`hid_jax.checkpoint.GLOB_CHARACTERS`)."""
-    return Path(run_dir) / CHECKPOINTS / safe_name(method).translate(_GLOB_FREE)
-
-
-_GLOB_FREE = str.maketrans({"[": "(", "]": ")", "*": "_", "?": "_"})
+    save under a path with glob characters (:data:`hid_jax.checkpoint.GLOB_REPLACEMENTS`)."""
+    return Path(run_dir) / CHECKPOINTS / safe_name(method).translate(str.maketrans(checkpoint.GLOB_REPLACEMENTS))
 
 
 def group_checkpoint_dir(run_dir: Path, methods: Sequence[str]) -> Path:
