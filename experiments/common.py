@@ -387,6 +387,7 @@ def summarise(env, config: Any, metrics: Dict[str, Any], wall_clock_s: float, se
     out: Dict[str, Any] = {
         "success_mean": float(final.mean()),
         "success_std": float(final.std()),
+        "success_per_seed": final.tolist(),  # the last evaluation of each seed
         "seeds": seeds,
         "env_steps": env_steps,
         "episodes": int(iterations * episodes_per_iteration),

@@ -465,7 +465,8 @@ def main(task: str, experiment: str, methods: Mapping[str, Method], figure_keys:
         if ref is not None:
             r["paper"] = ref
         row = {"method": name, "family": methods[name].family,
-               "success (ours)": f"{r['success_mean']:.2f} ± {r['success_std']:.2f}", "paper": shown,
+               "success (ours)": f"{r['success_mean']:.2f} ± {r['success_std']:.2f}",
+               "per seed": " / ".join(f"{x:.3f}" for x in r["success_per_seed"]), "paper": shown,
                "seeds": r["seeds"], "env steps": r["env_steps"], "wall-clock s": f"{r['wall_clock_s']:.0f}"}
         first = first_reaching(r, SUCCESS_TARGET)
         r[f"first_success_{SUCCESS_TARGET}"] = first
@@ -477,7 +478,7 @@ def main(task: str, experiment: str, methods: Mapping[str, Method], figure_keys:
                 r[f"train_success_ep{episode}"] = value
                 row[f"train success ep {episode}"] = f"{value:.2f}"
         rows.append(row)
-    columns = [c for c in ("method", "family", "success (ours)", "paper", "train success ep 100",
+    columns = [c for c in ("method", "family", "success (ours)", "per seed", "paper", "train success ep 100",
                            "train success ep 200", f"first eval >= {SUCCESS_TARGET}", "seeds", "env steps",
                            "wall-clock s") if any(c in r for r in rows)]
     table = common.markdown_table(rows, columns)

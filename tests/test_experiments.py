@@ -6,6 +6,7 @@ import subprocess
 import sys
 from typing import Tuple
 
+import numpy as np
 import pytest
 
 from experiments import bitflip, gridworld
@@ -81,8 +82,10 @@ def test_bitflip_run_folder_and_summary_schema(tmp_path):
     for r in data["methods"].values():
         assert {"success_mean", "success_std", "seeds", "env_steps"} <= set(r)
         assert r["seeds"] == 2 and 0.0 <= r["success_mean"] <= 1.0
+        assert len(r["success_per_seed"]) == 2 and np.isclose(np.mean(r["success_per_seed"]), r["success_mean"])
     assert (out / "fig1a_bitflip.png").stat().st_size > 0
-    assert (out / "methods" / "HER.json").exists()
+    her = json.loads((out / "methods" / "HER.json").read_text())
+    assert data["methods"]["HER"]["success_per_seed"] == [s[-1] for s in her["curves"]["eval_success_per_seed"]]
     # a non-empty run folder is never silently reused
     with pytest.raises(SystemExit) as e:
         bitflip.main(["--preset", "quick", "--n-bits", "4", "--out", str(out)])

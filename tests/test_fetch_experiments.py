@@ -204,7 +204,7 @@ def test_fetch_training_end_to_end_on_cpu(tmp_path):
     assert {"success_mean", "success_std", "seeds", "env_steps", "family"} <= set(r)
     assert r["seeds"] == 1 and r["env_steps"] == 100 and r["family"] == "ddpg" and 0.0 <= r["success_mean"] <= 1.0
     results_md = (out / "results.md").read_text()
-    assert "| DDPG+HER | ddpg |" in results_md
+    assert f"| DDPG+HER | ddpg | {r['success_mean']:.2f} ± 0.00 | {r['success_per_seed'][0]:.3f} |" in results_md
     assert "training success by episode" in results_md and "1.25M" not in results_md  # Reach's claims are per episode
     assert data["paper_env_steps"] is None
     assert (out / "success_vs_steps.png").stat().st_size > 0
