@@ -11,8 +11,8 @@ all their seeds.  Writes, to ``--out`` (default ``FIRST_RUN_DIR/plots``):
 * one PNG per figure of ``curves.json`` (mean +- std over seeds, pooled exactly from
   each folder's mean, std and seed count);
 * ``eval_success.png``: greedy evaluation success of every method, from per-seed data;
-* ``results.md``: a markdown table (final success, return of the last 100 episodes,
-  K, env steps, wall clock), also printed.
+* ``results.md``: a markdown table (final success, mean +- std and per seed, return of the
+  last 100 episodes, K, HID pairs kept per k, env steps, wall clock), also printed.
 
 Exit code 2 when a folder is not a run folder.
 """
@@ -143,7 +143,7 @@ def table_rows(group: List[Dict[str, Any]]) -> List[Dict[str, Any]]:
     methods = list(dict.fromkeys(m for run in group for m in run_methods(run)))
     rows = []
     for method in methods:
-        finals, ret, ks, steps, wall, runs_used = [], [], [], [], 0.0, []
+        finals, ret, ks, steps, wall, runs_used, kept = [], [], [], [], 0.0, [], []
         for run in group:
             info = run["summary"].get("methods", {}).get(method) or run["methods"].get(method)
             data = eval_per_seed(run, method)
@@ -158,6 +158,8 @@ def table_rows(group: List[Dict[str, Any]]) -> List[Dict[str, Any]]:
                                 int(info.get("seeds", 1))))
                 if "final_k_mean" in info:
                     ks.append(info["final_k_mean"])
+                if "accepted_per_k" in info:
+                    kept.append((np.asarray(info["accepted_per_k"], np.float64), int(info.get("seeds", 1))))
                 steps.append(info.get("env_steps"))
                 wall += float(info.get("wall_clock_s", 0.0))
             elif data is not None:
@@ -169,25 +171,31 @@ def table_rows(group: List[Dict[str, Any]]) -> List[Dict[str, Any]]:
         row = {"method": method, "runs": runs_used, "seeds": int(final.size),
                "success_mean": float(final.mean()) if final.size else float("nan"),
                "success_std": float(final.std()) if final.size else float("nan"),
+               "success_per_seed": final.tolist(),
                "k": float(np.mean(ks)) if ks else None, "env_steps": steps[0] if len(set(steps)) == 1 else steps,
                "wall_clock_s": wall}
         if ret:
             m, s = pool(ret)
             row["return_last100_mean"], row["return_last100_std"] = float(m), float(s)
+        if kept and len({len(k) for k, _ in kept}) == 1:  # HID pairs kept per seed, each k: seed-weighted mean
+            row["accepted_per_k"] = (sum(k * n for k, n in kept) / sum(n for _, n in kept)).tolist()
         rows.append(row)
     return rows
 
 
 def markdown_table(experiment: str, rows: List[Dict[str, Any]]) -> str:
     out = [f"### {experiment}", "",
-           "| method | seeds | final eval success | return (last 100) | K | env steps | wall s |",
-           "|---|---:|---:|---:|---:|---:|---:|"]
+           "| method | seeds | final eval success | per seed | return (last 100) | K | HID pairs kept per seed, k = 1, 2, ... "
+           "| env steps | wall s |",
+           "|---|---:|---:|---|---:|---:|---|---:|---:|"]
     for r in rows:
         ret = (f"{r['return_last100_mean']:.2f} ± {r['return_last100_std']:.2f}"
                if "return_last100_mean" in r else "-")
         k = f"{r['k']:.1f}" if r["k"] is not None else "-"
-        out.append(f"| {r['method']} | {r['seeds']} | {r['success_mean']:.3f} ± {r['success_std']:.3f} | {ret} | "
-                   f"{k} | {r['env_steps']} | {r['wall_clock_s']:.0f} |")
+        per_seed = " / ".join(f"{x:.3f}" for x in r["success_per_seed"]) or "-"
+        kept = " / ".join(f"{x:,.0f}" for x in r["accepted_per_k"]) if "accepted_per_k" in r else "-"
+        out.append(f"| {r['method']} | {r['seeds']} | {r['success_mean']:.3f} ± {r['success_std']:.3f} | {per_seed} | "
+                   f"{ret} | {k} | {kept} | {r['env_steps']} | {r['wall_clock_s']:.0f} |")
     return "\n".join(out) + "\n"
 
 

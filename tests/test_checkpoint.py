@@ -415,7 +415,8 @@ def test_plot_cli_pools_run_folders(tiny, reference, tmp_path, capsys, monkeypat
     table = (tmp_path / "plots" / "results.md").read_text()
     final = np.asarray(metrics["eval_success"])[:, -1]
     assert "| method | seeds | final eval success |" in table
-    assert f"| tiny | 2 | {final.mean():.3f} ± {final.std():.3f} |" in table  # pooled over both folders
+    # pooled over both folders, each seed's final success beside the mean
+    assert f"| tiny | 2 | {final.mean():.3f} ± {final.std():.3f} | {final[0]:.3f} / {final[1]:.3f} |" in table
     assert "| live only | 2 |" in table and table in printed.out
     assert out["plots"]
     # folders of different methods may share a base seed: no warning
@@ -429,6 +430,21 @@ def test_plot_cli_pools_run_folders(tiny, reference, tmp_path, capsys, monkeypat
         (tmp_path / "notarun").mkdir()
         plot.main([str(tmp_path / "notarun")])
     assert e.value.code == 2
+
+
+def test_plot_table_pools_hid_pairs_kept_by_seeds(tmp_path):
+    """Two folders of one method, 1 and 3 seeds: the pairs kept per k are the seed-weighted mean,
+    the per-seed successes the seeds of both folders in order."""
+    def run(name, per_seed, kept):
+        info = {"seeds": len(per_seed), "accepted_per_k": kept, "env_steps": 100, "wall_clock_s": 1.0,
+                "curves": {"episodes": [10], "eval_success_per_seed": [[x] for x in per_seed]}}
+        return {"dir": tmp_path / name, "summary": {"methods": {"M": info}}, "methods": {"M": info}, "live": {}}
+
+    rows = plot.table_rows([run("a", [0.5], [10.0, 4.0]), run("b", [0.1, 0.2, 0.3], [30.0, 8.0])])
+    assert rows[0]["success_per_seed"] == [0.5, 0.1, 0.2, 0.3]
+    np.testing.assert_allclose(rows[0]["accepted_per_k"], [25.0, 7.0])
+    assert "| 0.500 / 0.100 / 0.200 / 0.300 |" in plot.markdown_table("x", rows)
+    assert "| 25 / 7 |" in plot.markdown_table("x", rows)
 
 
 def test_pooled_mean_std_equals_all_seeds():
