@@ -194,7 +194,8 @@ class FetchExperiment(common.PCHIDExperimentConfig):
                                        "'slots' each B_k equally often (PEHID has one buffer)")
     hid_weight: float = field(1.0, "weight of the HID loss in the joint methods")
     physics: str = field("", "Fetch physics overrides, comma-separated k=v of FetchConfig's "
-                             f"{', '.join(PHYSICS_FIELDS)} (default: the parity model; "
+                             f"{', '.join(PHYSICS_FIELDS)}, or 'fast' (envs.fetch.FAST_PHYSICS: 10 substeps, "
+                             "a 4-step line search, ~2.6x faster; default: gymnasium-robotics' 20 substeps; "
                              "envs/fetch/README.md gives each lever's parity)")
     batching: str = field("auto", "how a batch of envs is stepped: vmap, sequential (lax.map; fast to compile "
                                   "on a CPU) or auto (sequential on a CPU backend, vmap elsewhere)")
@@ -316,16 +317,19 @@ def sequential_physics(env):
 
 
 def parse_physics(text: str) -> Dict[str, int]:
-    """``"ls_iterations=4,substeps=10"`` -> ``{"ls_iterations": 4, "substeps": 10}``; '' -> {}.
+    """``"ls_iterations=4,substeps=10"`` -> ``{"ls_iterations": 4, "substeps": 10}``; '' -> {};
+    the item ``fast`` stands for ``envs.fetch.FAST_PHYSICS`` (10 substeps, a 4-step line search).
     ValueError on a bad item or on values FetchConfig rejects (its own checks, before any compile)."""
-    from envs.fetch.env import FetchConfig
+    from envs.fetch.env import FAST_PHYSICS, FetchConfig
 
     overrides: Dict[str, int] = {}
-    for item in filter(None, (part.strip() for part in text.split(","))):
+    fast = [f"{name}={value}" for name, value in FAST_PHYSICS.items()]
+    items = [part.strip() for part in text.split(",") if part.strip()]
+    for item in [kv for part in items for kv in (fast if part == "fast" else [part])]:
         name, sep, value = item.partition("=")
         name = name.strip()
         if not sep or name not in PHYSICS_FIELDS:
-            raise ValueError(f"--physics: {item!r} is not k=v with k one of {list(PHYSICS_FIELDS)}")
+            raise ValueError(f"--physics: {item!r} is neither 'fast' nor k=v with k one of {list(PHYSICS_FIELDS)}")
         if name in overrides:
             raise ValueError(f"--physics: {name} is given twice")
         try:

@@ -17,25 +17,26 @@ import pytest
 
 import envs
 from envs.core import Box
-from envs.fetch import scripted
+from envs.fetch import FAST_PHYSICS, scripted
 from envs.fetch.host import HostFetch
 
 FIX = Path(__file__).parent / "fixtures" / "fetch"
 _CACHE = {}
 
 
-def setup(task):
-    """(env, jitted step, host twin), built once per task."""
-    if task not in _CACHE:
-        env = envs.make(task)
+def setup(task, **config):
+    """(env, jitted step, host twin on the same physics options), built once per task and config."""
+    key = (task, tuple(sorted(config.items())))
+    if key not in _CACHE:
+        env = envs.make(task, **config)
 
         @jax.jit
         @chex.assert_max_traces(n=1)
         def step(state, action):
             return env.step(state, action)
 
-        _CACHE[task] = (env, step, HostFetch(task, env.config.physics))
-    return _CACHE[task]
+        _CACHE[key] = (env, step, HostFetch(task, env.config.physics))
+    return _CACHE[key]
 
 
 def fixture(task):
@@ -195,8 +196,11 @@ def test_push_reset_sampling():
     assert st.obs["observation"].shape == (25,)
 
 
-def test_push_random_actions_match_reference():
-    env, step, host = setup("FetchPush")
+def push_random_episode_errors(**config):
+    """Push random episode 1 (it touches the block at step 14) on MJX beside gymnasium-robotics and the
+    C twin on the same options: the gripper's worst error to the reference over 50 steps, and before
+    the touch the block's worst error to the reference and MJX's worst error to the C twin."""
+    env, step, host = setup("FetchPush", **config)
     f = fixture("FetchPush")
     e = 1  # this episode touches the block at step 14
     st = start(env, f, "rand", e)
@@ -212,9 +216,24 @@ def test_push_random_actions_match_reference():
         if t + 1 < touch:  # after contact the trajectories drift apart (chaotic contact)
             obj_err_pre = max(obj_err_pre, np.abs(o[3:6] - ref[t + 1, 3:6]).max())
             host_err = max(host_err, np.abs(o[:6] - h[:6]).max())
+    return grip_err, obj_err_pre, host_err
+
+
+def test_push_random_actions_match_reference():
+    grip_err, obj_err_pre, host_err = push_random_episode_errors()
     # Before the block is touched MJX follows MuJoCo C to ~5e-7 m (the fingers rest on the table:
     # with MJX's own box-box contacts it was 0.8 mm; envs/fetch/contacts.py)
     assert grip_err < 3e-3 and obj_err_pre < 1e-3 and host_err < 1e-5, (grip_err, obj_err_pre, host_err)
+
+
+def test_fast_physics_follows_the_c_engine_on_the_same_options():
+    """``FAST_PHYSICS`` (10 substeps of 4 ms, a 4-step line search): MJX still follows MuJoCo C on the
+    same options before contact; the longer substep costs the gripper a few mm against
+    gymnasium-robotics' 20 substeps (3.7 mm here, 4.2 mm worst of the 8 random episodes, 1.2 mm at the
+    default; envs/fetch/README.md)."""
+    assert dict(FAST_PHYSICS) == {"substeps": 10, "ls_iterations": 4}
+    grip_err, obj_err_pre, host_err = push_random_episode_errors(**FAST_PHYSICS)
+    assert 2e-3 < grip_err < 6e-3 and obj_err_pre < 1e-3 and host_err < 1e-5, (grip_err, obj_err_pre, host_err)
 
 
 def test_push_scripted_success_matches_reference():

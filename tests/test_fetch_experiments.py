@@ -71,6 +71,12 @@ def test_physics_overrides_reach_the_env():
     assert fc.parse_physics(" ls_iterations=4 , substeps=10") == {"ls_iterations": 4, "substeps": 10}
     with pytest.raises(ValueError, match="twice"):
         fc.parse_physics("substeps=10,substeps=20")
+    assert fc.parse_physics("fast") == {"substeps": 10, "ls_iterations": 4}  # envs.fetch.FAST_PHYSICS
+    assert fc.parse_physics("fast,iterations=6") == {"substeps": 10, "ls_iterations": 4, "iterations": 6}
+    with pytest.raises(ValueError, match="substeps is given twice"):
+        fc.parse_physics("fast,substeps=20")
+    with pytest.raises(ValueError, match="neither 'fast'"):
+        fc.parse_physics("faster")
     env = fc.make_env("FetchPush", "vmap", "ls_iterations=4,iterations=6")
     assert (env.config.ls_iterations, env.config.iterations) == (4, 6)
     assert (env.mj_model.opt.ls_iterations, env.mj_model.opt.iterations) == (4, 6)

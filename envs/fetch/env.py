@@ -16,7 +16,8 @@ goal; the MJX ``Data`` is rebuilt from it on every step (no contact arrays are s
 from __future__ import annotations
 
 import dataclasses
-from typing import Dict, Optional
+import types
+from typing import Dict, Mapping, Optional
 
 import jax
 import jax.numpy as jnp
@@ -86,6 +87,14 @@ class FetchConfig(EnvConfig):
     def physics(self) -> fm.PhysicsOptions:
         return fm.PhysicsOptions(iterations=self.iterations, ls_iterations=self.ls_iterations,
                                  substeps=self.substeps, palm_contact=self.palm_contact)
+
+
+# The fastest solver setting that keeps scripted parity on all four tasks (2-core CPU, full scale,
+# 2026-12-24, envs/fetch/README.md "The fast physics"): 10 substeps of 4 ms and a 4-step line
+# search.  About 2.6x the default's FetchPush env steps/s on one H100 (benchmarks/README.md), for a
+# gripper that tracks gymnasium-robotics to 4-5 mm instead of 1.3-1.5 mm.  Not the default: the
+# default keeps gymnasium-robotics' 20 substeps of 2 ms.  ``envs.make(task, **FAST_PHYSICS)``.
+FAST_PHYSICS: Mapping[str, int] = types.MappingProxyType({"substeps": 10, "ls_iterations": 4})
 
 
 @struct.dataclass
