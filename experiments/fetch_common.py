@@ -195,7 +195,7 @@ class FetchExperiment(common.PCHIDExperimentConfig):
     hid_weight: float = field(1.0, "weight of the HID loss in the joint methods")
     physics: str = field("", "Fetch physics overrides, comma-separated k=v of FetchConfig's "
                              f"{', '.join(PHYSICS_FIELDS)}, or 'fast' (envs.fetch.FAST_PHYSICS: 10 substeps, "
-                             "a 4-step line search, ~2.6x faster; default: gymnasium-robotics' 20 substeps; "
+                             "a 4-step line search, 2.6x the env steps/s at 16k envs; default: gymnasium-robotics' 20 substeps; "
                              "envs/fetch/README.md gives each lever's parity)")
     batching: str = field("auto", "how a batch of envs is stepped: vmap, sequential (lax.map; fast to compile "
                                   "on a CPU) or auto (sequential on a CPU backend, vmap elsewhere)")

@@ -229,8 +229,8 @@ def test_push_random_actions_match_reference():
 def test_fast_physics_follows_the_c_engine_on_the_same_options():
     """``FAST_PHYSICS`` (10 substeps of 4 ms, a 4-step line search): MJX still follows MuJoCo C on the
     same options before contact; the longer substep costs the gripper a few mm against
-    gymnasium-robotics' 20 substeps (3.7 mm here, 4.2 mm worst of the 8 random episodes, 1.2 mm at the
-    default; envs/fetch/README.md)."""
+    gymnasium-robotics' 20 substeps (3.65 mm here, 4.22 mm worst of the 8 random episodes; 0.85 mm here
+    at the default; envs/fetch/README.md)."""
     assert dict(FAST_PHYSICS) == {"substeps": 10, "ls_iterations": 4}
     grip_err, obj_err_pre, host_err = push_random_episode_errors(**FAST_PHYSICS)
     assert 2e-3 < grip_err < 6e-3 and obj_err_pre < 1e-3 and host_err < 1e-5, (grip_err, obj_err_pre, host_err)

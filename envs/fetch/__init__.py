@@ -1,7 +1,7 @@
 """MJX Fetch tasks (FetchReach, FetchPush, FetchSlide, FetchPickAndPlace); see README.md here.
 
     env = envs.make("FetchPush")            # config fields: see FetchConfig
-    env = envs.make("FetchPush", **FAST_PHYSICS)  # 2.6x faster, scripted parity kept (README.md)
+    env = envs.make("FetchPush", **FAST_PHYSICS)  # 2.6x at 16k envs, scripted parity kept (README.md)
     state = env.reset(key)                  # or env.reset_to(object_xy, goal)
     state = env.step(state, action)         # action in [-1, 1]^4
 """

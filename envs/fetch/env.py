@@ -89,11 +89,12 @@ class FetchConfig(EnvConfig):
                                  substeps=self.substeps, palm_contact=self.palm_contact)
 
 
-# The fastest solver setting that keeps scripted parity on all four tasks (2-core CPU, full scale,
-# 2026-12-24, envs/fetch/README.md "The fast physics"): 10 substeps of 4 ms and a 4-step line
-# search.  About 2.6x the default's FetchPush env steps/s on one H100 (benchmarks/README.md), for a
-# gripper that tracks gymnasium-robotics to 4-5 mm instead of 1.3-1.5 mm.  Not the default: the
-# default keeps gymnasium-robotics' 20 substeps of 2 ms.  ``envs.make(task, **FAST_PHYSICS)``.
+# The fastest solver setting measured so far that keeps scripted parity on all four tasks (2-core
+# CPU, full scale, 2026-12-24, envs/fetch/README.md "The fast physics"): 10 substeps of 4 ms and a
+# 4-step line search.  2.6x the default's FetchPush env steps/s at 16,384 envs on one H100
+# (benchmarks/README.md), for a gripper that tracks gymnasium-robotics to 4-5 mm instead of
+# 1.3-1.5 mm.  Not the default: the default keeps gymnasium-robotics' 20 substeps of 2 ms.
+# ``envs.make(task, **FAST_PHYSICS)``.
 FAST_PHYSICS: Mapping[str, int] = types.MappingProxyType({"substeps": 10, "ls_iterations": 4})
 
 
