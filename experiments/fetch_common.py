@@ -195,8 +195,8 @@ class FetchExperiment(common.PCHIDExperimentConfig):
     hid_weight: float = field(1.0, "weight of the HID loss in the joint methods")
     physics: str = field("", "Fetch physics overrides, comma-separated k=v of FetchConfig's "
                              f"{', '.join(PHYSICS_FIELDS)}, or 'fast' (envs.fetch.FAST_PHYSICS: 10 substeps, "
-                             "a 4-step line search, 2.6x the env steps/s at 16k envs; default: gymnasium-robotics' 20 substeps; "
-                             "envs/fetch/README.md gives each lever's parity)")
+                             "a 4-step line search, 2.6x the env steps/s at 16k envs; default: "
+                             "gymnasium-robotics' 20 substeps; envs/fetch/README.md gives each lever's parity)")
     batching: str = field("auto", "how a batch of envs is stepped: vmap, sequential (lax.map; fast to compile "
                                   "on a CPU) or auto (sequential on a CPU backend, vmap elsewhere)")
     compile_cache: str = field("~/.cache/hid-jax/xla", "persistent XLA compilation cache ('' = off): a rerun "
@@ -323,24 +323,28 @@ def parse_physics(text: str) -> Dict[str, int]:
     from envs.fetch.env import FAST_PHYSICS, FetchConfig
 
     overrides: Dict[str, int] = {}
-    fast = [f"{name}={value}" for name, value in FAST_PHYSICS.items()]
-    items = [part.strip() for part in text.split(",") if part.strip()]
-    for item in [kv for part in items for kv in (fast if part == "fast" else [part])]:
-        name, sep, value = item.partition("=")
-        name = name.strip()
-        if not sep or name not in PHYSICS_FIELDS:
-            raise ValueError(f"--physics: {item!r} is neither 'fast' nor k=v with k one of {list(PHYSICS_FIELDS)}")
-        if name in overrides:
-            raise ValueError(f"--physics: {name} is given twice")
-        try:
-            overrides[name] = int(value)
-        except ValueError:
-            raise ValueError(f"--physics: {name} must be an integer, got {value.strip()!r}") from None
+    for item in filter(None, (part.strip() for part in text.split(","))):
+        for name, value in (FAST_PHYSICS.items() if item == "fast" else [_physics_lever(item)]):
+            if name in overrides:
+                raise ValueError(f"--physics: {name} is given twice")
+            overrides[name] = value
     try:
         FetchConfig(**overrides).validate()
     except ValueError as err:
         raise ValueError(f"--physics: {err}") from None
     return overrides
+
+
+def _physics_lever(item: str) -> Tuple[str, int]:
+    """One ``k=v`` item of ``--physics``: (name, integer value)."""
+    name, sep, value = item.partition("=")
+    name = name.strip()
+    if not sep or name not in PHYSICS_FIELDS:
+        raise ValueError(f"--physics: {item!r} is neither 'fast' nor k=v with k one of {list(PHYSICS_FIELDS)}")
+    try:
+        return name, int(value)
+    except ValueError:
+        raise ValueError(f"--physics: {name} must be an integer, got {value.strip()!r}") from None
 
 
 def make_env(task: str, batching: str = "auto", physics: str = ""):
