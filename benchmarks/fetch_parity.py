@@ -14,10 +14,13 @@ twin (``envs.fetch.host``, same edited model) is run too, to separate the effect
 the model edits from the effect of the MJX engine.  ``--host-only`` runs the twin alone:
 a few seconds per task on a CPU, to check a physics lever's parity (substeps, solver
 iterations) before timing it on the GPU; MJX matches the twin on the same options (see
-envs/fetch/README.md).
+envs/fetch/README.md).  ``--host-patch`` also changes options the env has no field for (cone,
+solver, the condim of the finger pairs) on the twin's compiled model: a screen of levers that
+would need a model edit, run on the twin alone.
 
     python -m benchmarks.fetch_parity --out results.json [--tasks FetchPush ...]
     python -m benchmarks.fetch_parity --host-only --config "{'substeps': 10}" --out host10.json
+    python -m benchmarks.fetch_parity --host-only --host-patch "{'solver': 'cg', 'iterations': 32}" --out cg32.json
     python -m benchmarks.fetch_parity --host --sequential --tasks FetchSlide --out slide.json  # on a CPU
 """
 
@@ -30,9 +33,11 @@ from pathlib import Path
 
 import jax
 import jax.numpy as jnp
+import mujoco
 import numpy as np
 
 import envs
+from envs.fetch import model as fm
 from envs.fetch import scripted
 from envs.fetch.env import FetchConfig
 from envs.fetch.host import HostFetch
@@ -40,6 +45,48 @@ from benchmarks.timing import compiled, timed_calls
 
 FIXTURES = Path(__file__).resolve().parents[1] / "tests" / "fixtures" / "fetch"
 STEPS = 50
+HOST_PATCHES = {  # --host-patch key -> the values it takes
+    "cone": ("pyramidal", "elliptic"),
+    "solver": ("newton", "cg"),
+    "iterations": "a positive int (after --config's)",
+    "tolerance": "a positive float",
+    "finger_table_condim": (1, 3, 4, 6),
+    "finger_object_condim": (1, 3, 4, 6),
+}
+
+
+def patch_host_model(m: mujoco.MjModel, patch: dict) -> None:
+    """Apply a ``--host-patch`` to the C twin's compiled model in place; ValueError on a bad key
+    or value.  ``finger_table_condim`` / ``finger_object_condim`` set the contact dimension of the
+    explicit finger-table / finger-object pairs (MuJoCo's mix gives 4)."""
+    for key, value in patch.items():
+        allowed = HOST_PATCHES.get(key)
+        if allowed is None:
+            raise ValueError(f"--host-patch: unknown key {key!r}; keys: {list(HOST_PATCHES)}")
+        if isinstance(allowed, tuple) and value not in allowed:
+            raise ValueError(f"--host-patch: {key} must be one of {allowed}, got {value!r}")
+        if key == "cone":
+            m.opt.cone = {"pyramidal": mujoco.mjtCone.mjCONE_PYRAMIDAL, "elliptic": mujoco.mjtCone.mjCONE_ELLIPTIC}[value]
+        elif key == "solver":
+            m.opt.solver = {"newton": mujoco.mjtSolver.mjSOL_NEWTON, "cg": mujoco.mjtSolver.mjSOL_CG}[value]
+        elif key == "iterations":
+            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+                raise ValueError(f"--host-patch: iterations must be {allowed}, got {value!r}")
+            m.opt.iterations = value
+        elif key == "tolerance":
+            if not isinstance(value, (int, float)) or isinstance(value, bool) or not value > 0:
+                raise ValueError(f"--host-patch: tolerance must be {allowed}, got {value!r}")
+            m.opt.tolerance = value
+        else:
+            other = fm.TABLE_BODY if key == "finger_table_condim" else fm.OBJECT_GEOM
+            pairs = [i for i in range(m.npair) if _pair_names(m, i) in {(f, other) for f in fm.FINGER_GEOMS}]
+            if not pairs:
+                raise ValueError(f"--host-patch: {key}: this model has no finger-{other} pair")
+            m.pair_dim[pairs] = value
+
+
+def _pair_names(m: mujoco.MjModel, i: int) -> tuple:
+    return tuple(mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, g) for g in (m.pair_geom1[i], m.pair_geom2[i]))
 
 
 def episodes(task, f, n_scripted=None):
@@ -91,8 +138,9 @@ def run_mjx(env, task, xy, goal, kind, rand_actions, lock=None, sequential=False
     return np.asarray(obs), np.asarray(succ), np.asarray(err), compile_s, run_s
 
 
-def run_host(task, xy, goal, kind, rand_actions, config):
+def run_host(task, xy, goal, kind, rand_actions, config, patch=None):
     h = HostFetch(task, config.physics)
+    patch_host_model(h.m, patch or {})
     ctrl = scripted.CONTROLLERS[task]
     out, succ = [], []
     for i in range(len(kind)):
@@ -152,6 +200,8 @@ def main():
     p.add_argument("--host", action="store_true", help="also run the C-engine twin")
     p.add_argument("--host-only", action="store_true", help="run the C-engine twin alone (no MJX, no compile)")
     p.add_argument("--config", default="{}", help="env config overrides as a Python dict literal")
+    p.add_argument("--host-patch", default="{}",
+                   help=f"with --host-only: C-twin model changes as a dict literal, keys {list(HOST_PATCHES)}")
     p.add_argument("--out", default="fetch_parity.json")
     p.add_argument("--gpu-lock", default="", help="flock file serialising GPU runs of parallel processes")
     p.add_argument("--sequential", action="store_true",
@@ -159,8 +209,12 @@ def main():
                         "Cholesky deadlocked on the Slide batch")
     args = p.parse_args()
     overrides = eval(args.config)  # noqa: S307 - a CLI literal
+    host_patch = eval(args.host_patch)  # noqa: S307 - a CLI literal
+    if host_patch and not args.host_only:
+        p.error("--host-patch changes the C twin alone: use it with --host-only")
     results = {"device": str(jax.devices()[0].device_kind), "backend": jax.default_backend(),
                "jax": jax.__version__, "date": time.strftime("%Y-%m-%d"), "config": overrides,
+               "host_patch": host_patch,
                "sequential": args.sequential,
                "reference": json.loads((FIXTURES / "reference.json").read_text()).get("mujoco"),
                "tasks": {}}
@@ -171,7 +225,7 @@ def main():
             config = FetchConfig(**overrides)
             config.validate()
             start = time.perf_counter()
-            hobs, hsucc = run_host(task, xy, goal, kind, f["rand_actions"], config)
+            hobs, hsucc = run_host(task, xy, goal, kind, f["rand_actions"], config, host_patch)
             r = {"host_c_engine": compare(task, f, hobs, hsucc, kind), "batch": int(len(kind)),
                  "host_s": round(time.perf_counter() - start, 2)}
             results["tasks"][task] = r

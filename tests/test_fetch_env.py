@@ -494,6 +494,53 @@ def test_parity_benchmark_host_only_replays_the_reference(tmp_path):
     assert base["rand_grip_max_err_mm_worst"] < coarse["rand_grip_max_err_mm_worst"] < 8.0
 
 
+def test_parity_benchmark_host_patch_changes_only_what_it_names(tmp_path):
+    """``--host-patch`` edits the C twin's compiled model: the finger pairs' condim (and no other
+    pair's), the cone and the solver; bad keys and values are errors, and without ``--host-only``
+    the CLI refuses it.  Through the CLI it reaches the replay: Reach's random episode 6 touches the
+    table, whose torsional friction condim 3 drops (0.39 -> 2.49 mm there); five others never touch it."""
+    import json
+    import sys
+
+    import mujoco
+
+    from benchmarks import fetch_parity
+    from envs.fetch import model as fm
+    from envs.fetch.host import HostFetch
+
+    m = HostFetch("FetchPush").m
+    before = m.pair_dim.copy()
+    names = [fetch_parity._pair_names(m, i) for i in range(m.npair)]
+    fetch_parity.patch_host_model(m, {"finger_table_condim": 3, "cone": "elliptic", "solver": "cg", "iterations": 32})
+    for i, (g1, g2) in enumerate(names):
+        finger_table = g1 in fm.FINGER_GEOMS and g2 == fm.TABLE_BODY
+        assert m.pair_dim[i] == (3 if finger_table else before[i]), (g1, g2)
+    assert sum(g1 in fm.FINGER_GEOMS and g2 == fm.TABLE_BODY for g1, g2 in names) == 2
+    assert (m.opt.cone, m.opt.solver, m.opt.iterations) == (mujoco.mjtCone.mjCONE_ELLIPTIC, mujoco.mjtSolver.mjSOL_CG, 32)
+    for bad in ({"condim": 3}, {"cone": "round"}, {"iterations": 0}, {"tolerance": -1.0}):
+        with pytest.raises(ValueError, match="--host-patch"):
+            fetch_parity.patch_host_model(m, bad)
+    with pytest.raises(ValueError, match="no finger-object0 pair"):
+        fetch_parity.patch_host_model(HostFetch("FetchReach").m, {"finger_object_condim": 3})
+
+    def run(*flags):
+        out = tmp_path / f"patch{len(flags)}.json"
+        old, sys.argv = sys.argv, ["fetch_parity", "--tasks", "FetchReach", "--scripted", "1", *flags, "--out", str(out)]
+        try:
+            fetch_parity.main()
+        finally:
+            sys.argv = old
+        return json.loads(out.read_text())
+
+    with pytest.raises(SystemExit):
+        run("--host-patch", "{'cone': 'elliptic'}")
+    base, patched = run("--host-only"), run("--host-only", "--host-patch", "{'finger_table_condim': 3}")
+    assert patched["host_patch"] == {"finger_table_condim": 3}
+    a, b = (r["tasks"]["FetchReach"]["host_c_engine"]["rand_grip_max_err_mm"] for r in (base, patched))
+    assert [a[i] for i in (0, 1, 3, 6, 7)] == [b[i] for i in (0, 1, 3, 6, 7)]  # they never touch the table
+    assert b[5] > a[5] + 1.0
+
+
 def test_parity_benchmark_sequential_equals_vmapped(tmp_path):
     """``benchmarks.fetch_parity --sequential`` (episodes one after another, the CPU route
     around jaxlib's batched-Cholesky deadlock on Slide) scores MJX as the vmapped batch does."""
