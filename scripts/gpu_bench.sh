@@ -200,6 +200,16 @@ JOBS
       MUJOCO_GL=egl lim 40 python3 -m benchmarks.fetch_render_check --out "$out/fetch_frames.png"
       python3 -m benchmarks.merge_results "$out/fetch_check.json" /tmp/par/*.json
       tar czf "$out/fetch_check_logs.tgz" -C /tmp/par . ;;
+    fetch_condim)
+      # The finger_condim=3 lever on top of FAST_PHYSICS (fewer constraint rows: Push 108 against 140;
+      # scripted parity on the 2-core CPU, envs/fetch/README.md): its FetchPush env steps/s beside
+      # FAST_PHYSICS alone in the same call, at 16k and 65k envs, and Push parity on the GPU.
+      par "${FETCH_CONDIM_LIMIT:-280}" <<'JOBS'
+push_fast||benchmarks.fetch_throughput --T 10 --runs FetchPush:16384:substeps=10,ls_iterations=4 FetchPush:65536:substeps=10,ls_iterations=4
+push_fast_fc3||benchmarks.fetch_throughput --T 10 --runs FetchPush:16384:substeps=10,ls_iterations=4,finger_condim=3 FetchPush:65536:substeps=10,ls_iterations=4,finger_condim=3
+parity_push_fast_fc3||benchmarks.fetch_parity --host --tasks FetchPush --config {'substeps':10,'ls_iterations':4,'finger_condim':3}
+JOBS
+      python3 -m benchmarks.merge_results "$out/fetch_condim.json" /tmp/par/*.json ;;
     fetch_levers)
       # The substep / line-search levers on the GPU: throughput at larger batches and each lever
       # alone, parity of substeps=10 + ls_iterations=4 for the four tasks (MJX beside the C twin on the

@@ -236,6 +236,22 @@ def test_fast_physics_follows_the_c_engine_on_the_same_options():
     assert 2e-3 < grip_err < 6e-3 and obj_err_pre < 1e-3 and host_err < 1e-5, (grip_err, obj_err_pre, host_err)
 
 
+def test_finger_condim_3_keeps_the_exact_contacts_in_their_slots():
+    """``finger_condim=3`` moves the finger pairs into MJX's condim-3 contact group, so their slots
+    move; the exact finger-table contacts must follow them.  With FAST_PHYSICS, the fingers resting
+    on the table, MJX follows MuJoCo C on the same model to 4e-7 m before the touch, and the model has
+    Push's 108 constraint rows instead of 140 (envs/fetch/README.md, "Levers with no env field")."""
+    from mujoco import mjx
+
+    env, _, _ = setup("FetchPush", finger_condim=3, **FAST_PHYSICS)
+    assert mjx.make_data(env.mj_model)._impl.efc_J.shape[0] == 108
+    assert mjx.make_data(setup("FetchPush")[0].mj_model)._impl.efc_J.shape[0] == 140
+    grip_err, obj_err_pre, host_err = push_random_episode_errors(finger_condim=3, **FAST_PHYSICS)
+    assert 2e-3 < grip_err < 6e-3 and obj_err_pre < 1e-3 and host_err < 1e-5, (grip_err, obj_err_pre, host_err)
+    with pytest.raises(ValueError, match="finger_condim must be one of"):
+        envs.make("FetchPush", finger_condim=2)
+
+
 def test_push_scripted_success_matches_reference():
     env, step, _ = setup("FetchPush")
     f = fixture("FetchPush")

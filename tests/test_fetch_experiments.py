@@ -77,6 +77,9 @@ def test_physics_overrides_reach_the_env():
         fc.parse_physics("fast,substeps=20")
     with pytest.raises(ValueError, match="neither 'fast'"):
         fc.parse_physics("faster")
+    assert fc.parse_physics("fast,finger_condim=3") == {"substeps": 10, "ls_iterations": 4, "finger_condim": 3}
+    with pytest.raises(ValueError, match="finger_condim must be one of"):
+        fc.parse_physics("finger_condim=2")
     env = fc.make_env("FetchPush", "vmap", "ls_iterations=4,iterations=6")
     assert (env.config.ls_iterations, env.config.iterations) == (4, 6)
     assert (env.mj_model.opt.ls_iterations, env.mj_model.opt.iterations) == (4, 6)

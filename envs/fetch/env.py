@@ -34,11 +34,17 @@ from envs.fetch import kinematics as fk
 from envs.fetch import model as fm
 
 
+FINGER_CONDIMS = (0, 3, 4)  # FetchConfig.finger_condim: 0 = MuJoCo's mix (4)
+
+
 @dataclasses.dataclass(frozen=True)
 class FetchConfig(EnvConfig):
     """Options of every Fetch task (the defaults are the parity-checked setting).
 
     iterations / ls_iterations / substeps: MJX solver levers (see README for parity).
+    finger_condim: contact dimension of the finger-table and finger-object pairs; 0 keeps
+        MuJoCo's mix of the assets' values (4: with torsional friction), 3 drops the torsional
+        friction for fewer constraint rows (a speed lever; parity in README).
     weld_bias: add MuJoCo C's ``Jdot @ qvel`` term to the mocap weld (see ``physics_step``);
         False runs plain ``mjx.step`` physics (its stages, with ``fast_kinematics``; the
         gripper then drifts 10-18 mm from gymnasium-robotics over 50 random steps;
@@ -63,6 +69,7 @@ class FetchConfig(EnvConfig):
     ls_iterations: int = fm.PhysicsOptions.ls_iterations
     substeps: int = fm.PhysicsOptions.substeps
     palm_contact: bool = fm.PhysicsOptions.palm_contact
+    finger_condim: int = fm.PhysicsOptions.finger_condim
     weld_bias: bool = True
     fast_kinematics: bool = True
     exact_finger_table: bool = True
@@ -76,6 +83,9 @@ class FetchConfig(EnvConfig):
                 raise ValueError(f"Fetch: {name} must be a positive int, got {v!r}")
         if self.substeps > 200:
             raise ValueError(f"Fetch: substeps must be <= 200, got {self.substeps!r}")
+        if self.finger_condim not in FINGER_CONDIMS or isinstance(self.finger_condim, bool):
+            raise ValueError(f"Fetch: finger_condim must be one of {FINGER_CONDIMS} (0: MuJoCo's mix, 4), "
+                             f"got {self.finger_condim!r}")
         for name in ("palm_contact", "weld_bias", "fast_kinematics", "exact_finger_table",
                      "exact_object_contacts"):
             if not isinstance(getattr(self, name), bool):
@@ -86,7 +96,8 @@ class FetchConfig(EnvConfig):
     @property
     def physics(self) -> fm.PhysicsOptions:
         return fm.PhysicsOptions(iterations=self.iterations, ls_iterations=self.ls_iterations,
-                                 substeps=self.substeps, palm_contact=self.palm_contact)
+                                 substeps=self.substeps, palm_contact=self.palm_contact,
+                                 finger_condim=self.finger_condim)
 
 
 # The fastest solver setting measured so far that keeps scripted parity on all four tasks (2-core

@@ -128,6 +128,7 @@ class PhysicsOptions:
     substeps: int = N_SUBSTEPS   # physics steps per env step; timestep = 0.04 / substeps
     puck_sides: int = 16         # sides of the convex prism standing in for the Slide puck
     palm_contact: bool = False   # add a gripper-palm box vs the object (see EDITS)
+    finger_condim: int = 0       # condim of the finger-table / finger-object pairs; 0: MuJoCo's mix (4)
 
 
 # --------------------------------------------------------------------------- edits
@@ -240,7 +241,10 @@ def _explicit_pairs(spec: mujoco.MjSpec, ctx: BuildContext) -> None:
         pair = spec.add_pair()
         pair.geomname1, pair.geomname2 = g1, g2
         pair.name = f"hid:{g1}|{g2}"
-        pair.condim = mixed["condim"]
+        # finger_condim 3 drops the fingers' torsional friction: 2 of 6 constraint rows per contact
+        # slot (a speed lever; its parity in envs/fetch/README.md, "Levers with no env field").
+        finger = ctx.options.finger_condim and (g1 in FINGER_GEOMS or g2 in FINGER_GEOMS)
+        pair.condim = ctx.options.finger_condim if finger else mixed["condim"]
         pair.friction = mixed["friction"]
         pair.solref = mixed["solref"]
         pair.solimp = mixed["solimp"]
