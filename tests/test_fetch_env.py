@@ -513,7 +513,7 @@ def test_parity_benchmark_host_only_replays_the_reference(tmp_path):
 def test_parity_benchmark_host_patch_changes_only_what_it_names(tmp_path):
     """``--host-patch`` edits the C twin's compiled model: the finger pairs' condim (and no other
     pair's), the cone and the solver; bad keys and values are errors, and without ``--host-only``
-    the CLI refuses it.  Through the CLI it reaches the replay: Reach's random episode 6 touches the
+    the CLI refuses it.  Through the CLI it reaches the replay: Reach's random episode 5 (from 0) touches the
     table, whose torsional friction condim 3 drops (0.39 -> 2.49 mm there); five others never touch it."""
     import json
     import sys
