@@ -55,27 +55,42 @@ HOST_PATCHES = {  # --host-patch key -> the values it takes
 }
 
 
-def patch_host_model(m: mujoco.MjModel, patch: dict) -> None:
-    """Apply a ``--host-patch`` to the C twin's compiled model in place; ValueError on a bad key
-    or value.  ``finger_table_condim`` / ``finger_object_condim`` set the contact dimension of the
-    explicit finger-table / finger-object pairs (MuJoCo's mix gives 4)."""
+def check_host_patch(patch, tasks=()) -> None:
+    """ValueError unless ``patch`` is a valid ``--host-patch`` for every one of ``tasks``."""
+    if not isinstance(patch, dict):
+        raise ValueError(f"--host-patch: expected a dict literal, got {patch!r}")
     for key, value in patch.items():
         allowed = HOST_PATCHES.get(key)
         if allowed is None:
             raise ValueError(f"--host-patch: unknown key {key!r}; keys: {list(HOST_PATCHES)}")
-        if isinstance(allowed, tuple) and value not in allowed:
-            raise ValueError(f"--host-patch: {key} must be one of {allowed}, got {value!r}")
+        if isinstance(allowed, tuple):
+            ok = value in allowed and type(value) is type(allowed[0])  # no True for 1, no 3.0 for 3
+        elif key == "iterations":
+            ok = type(value) is int and value >= 1
+        else:  # tolerance
+            ok = type(value) in (int, float) and value > 0
+        if not ok:
+            raise ValueError(f"--host-patch: {key} must be {'one of ' if isinstance(allowed, tuple) else ''}"
+                             f"{allowed}, got {value!r}")
+    if "finger_object_condim" in patch:
+        for task in tasks:
+            if task in fm.TASKS and not fm.TASKS[task].has_object:
+                raise ValueError(f"--host-patch: finger_object_condim: {task} has no object")
+
+
+def patch_host_model(m: mujoco.MjModel, patch: dict) -> None:
+    """Apply a ``--host-patch`` to the C twin's compiled model in place; ValueError on a bad key
+    or value.  ``finger_table_condim`` / ``finger_object_condim`` set the contact dimension of the
+    explicit finger-table / finger-object pairs (MuJoCo's mix gives 4)."""
+    check_host_patch(patch)
+    for key, value in patch.items():
         if key == "cone":
             m.opt.cone = {"pyramidal": mujoco.mjtCone.mjCONE_PYRAMIDAL, "elliptic": mujoco.mjtCone.mjCONE_ELLIPTIC}[value]
         elif key == "solver":
             m.opt.solver = {"newton": mujoco.mjtSolver.mjSOL_NEWTON, "cg": mujoco.mjtSolver.mjSOL_CG}[value]
         elif key == "iterations":
-            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
-                raise ValueError(f"--host-patch: iterations must be {allowed}, got {value!r}")
             m.opt.iterations = value
         elif key == "tolerance":
-            if not isinstance(value, (int, float)) or isinstance(value, bool) or not value > 0:
-                raise ValueError(f"--host-patch: tolerance must be {allowed}, got {value!r}")
             m.opt.tolerance = value
         else:
             other = fm.TABLE_BODY if key == "finger_table_condim" else fm.OBJECT_GEOM
@@ -212,6 +227,10 @@ def main():
     host_patch = eval(args.host_patch)  # noqa: S307 - a CLI literal
     if host_patch and not args.host_only:
         p.error("--host-patch changes the C twin alone: use it with --host-only")
+    try:
+        check_host_patch(host_patch, args.tasks)
+    except ValueError as err:
+        p.error(str(err))
     results = {"device": str(jax.devices()[0].device_kind), "backend": jax.default_backend(),
                "jax": jax.__version__, "date": time.strftime("%Y-%m-%d"), "config": overrides,
                "host_patch": host_patch,

@@ -248,8 +248,9 @@ def test_finger_condim_3_keeps_the_exact_contacts_in_their_slots():
     assert mjx.make_data(setup("FetchPush")[0].mj_model)._impl.efc_J.shape[0] == 140
     grip_err, obj_err_pre, host_err = push_random_episode_errors(finger_condim=3, **FAST_PHYSICS)
     assert 2e-3 < grip_err < 6e-3 and obj_err_pre < 1e-3 and host_err < 1e-5, (grip_err, obj_err_pre, host_err)
-    with pytest.raises(ValueError, match="finger_condim must be one of"):
-        envs.make("FetchPush", finger_condim=2)
+    for bad in (2, 3.0, True):
+        with pytest.raises(ValueError, match="finger_condim must be one of"):
+            envs.make("FetchPush", finger_condim=bad)
 
 
 def test_push_scripted_success_matches_reference():
@@ -511,10 +512,11 @@ def test_parity_benchmark_host_only_replays_the_reference(tmp_path):
 
 
 def test_parity_benchmark_host_patch_changes_only_what_it_names(tmp_path):
-    """``--host-patch`` edits the C twin's compiled model: the finger pairs' condim (and no other
-    pair's), the cone and the solver; bad keys and values are errors, and without ``--host-only``
-    the CLI refuses it.  Through the CLI it reaches the replay: Reach's random episode 5 (from 0) touches the
-    table, whose torsional friction condim 3 drops (0.39 -> 2.49 mm there); five others never touch it."""
+    """``--host-patch`` edits the C twin's compiled model: each finger pair's condim (and no other
+    pair's), the cone, the solver, iterations and tolerance; bad keys and values are errors, and the
+    CLI refuses them (and the patch without ``--host-only``) before any replay.  Through the CLI it
+    reaches the replay: in Reach's random episodes 2, 4 and 5 (from 0) the fingers touch the table,
+    whose torsional friction condim 3 drops (episode 5: 0.39 -> 2.49 mm); the other five never do."""
     import json
     import sys
 
@@ -527,17 +529,21 @@ def test_parity_benchmark_host_patch_changes_only_what_it_names(tmp_path):
     m = HostFetch("FetchPush").m
     before = m.pair_dim.copy()
     names = [fetch_parity._pair_names(m, i) for i in range(m.npair)]
-    fetch_parity.patch_host_model(m, {"finger_table_condim": 3, "cone": "elliptic", "solver": "cg", "iterations": 32})
-    for i, (g1, g2) in enumerate(names):
-        finger_table = g1 in fm.FINGER_GEOMS and g2 == fm.TABLE_BODY
-        assert m.pair_dim[i] == (3 if finger_table else before[i]), (g1, g2)
-    assert sum(g1 in fm.FINGER_GEOMS and g2 == fm.TABLE_BODY for g1, g2 in names) == 2
+    for key, other, condim in (("finger_table_condim", fm.TABLE_BODY, 3), ("finger_object_condim", fm.OBJECT_GEOM, 6)):
+        fetch_parity.patch_host_model(m, {key: condim})
+        touched = [i for i, (g1, g2) in enumerate(names) if g1 in fm.FINGER_GEOMS and g2 == other]
+        assert len(touched) == 2 and all(m.pair_dim[i] == condim for i in touched), key
+        assert all(m.pair_dim[i] == before[i] for i in range(m.npair) if i not in touched), key
+        m.pair_dim[:] = before
+    fetch_parity.patch_host_model(m, {"cone": "elliptic", "solver": "cg", "iterations": 32, "tolerance": 1e-6})
     assert (m.opt.cone, m.opt.solver, m.opt.iterations) == (mujoco.mjtCone.mjCONE_ELLIPTIC, mujoco.mjtSolver.mjSOL_CG, 32)
-    for bad in ({"condim": 3}, {"cone": "round"}, {"iterations": 0}, {"tolerance": -1.0}):
+    assert m.opt.tolerance == pytest.approx(1e-6)
+    for bad in ({"condim": 3}, {"cone": "round"}, {"iterations": 0}, {"iterations": True}, {"tolerance": -1.0},
+                {"finger_table_condim": True}, {"finger_table_condim": 3.0}, ["cone"]):
         with pytest.raises(ValueError, match="--host-patch"):
             fetch_parity.patch_host_model(m, bad)
-    with pytest.raises(ValueError, match="no finger-object0 pair"):
-        fetch_parity.patch_host_model(HostFetch("FetchReach").m, {"finger_object_condim": 3})
+    with pytest.raises(ValueError, match="FetchReach has no object"):
+        fetch_parity.check_host_patch({"finger_object_condim": 3}, ["FetchPush", "FetchReach"])
 
     def run(*flags):
         out = tmp_path / f"patch{len(flags)}.json"
@@ -548,8 +554,12 @@ def test_parity_benchmark_host_patch_changes_only_what_it_names(tmp_path):
             sys.argv = old
         return json.loads(out.read_text())
 
-    with pytest.raises(SystemExit):
-        run("--host-patch", "{'cone': 'elliptic'}")
+    for flags in (["--host-patch", "{'cone': 'elliptic'}"],  # no --host-only
+                  ["--host-only", "--host-patch", "{'cone': 'round'}"],
+                  ["--host-only", "--host-patch", "{'finger_object_condim': 3}"]):  # Reach has no object
+        with pytest.raises(SystemExit):
+            run(*flags)
+    assert not list(tmp_path.iterdir())  # refused before any replay
     base, patched = run("--host-only"), run("--host-only", "--host-patch", "{'finger_table_condim': 3}")
     assert patched["host_patch"] == {"finger_table_condim": 3}
     a, b = (r["tasks"]["FetchReach"]["host_c_engine"]["rand_grip_max_err_mm"] for r in (base, patched))

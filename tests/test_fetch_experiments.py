@@ -10,6 +10,7 @@ import sys
 
 import jax
 import jax.numpy as jnp
+import mujoco
 import numpy as np
 import pytest
 
@@ -80,6 +81,11 @@ def test_physics_overrides_reach_the_env():
     assert fc.parse_physics("fast,finger_condim=3") == {"substeps": 10, "ls_iterations": 4, "finger_condim": 3}
     with pytest.raises(ValueError, match="finger_condim must be one of"):
         fc.parse_physics("finger_condim=2")
+    pair_dims = lambda env: {n: int(env.mj_model.pair_dim[i]) for i, n in enumerate(
+        mujoco.mj_id2name(env.mj_model, mujoco.mjtObj.mjOBJ_PAIR, i) for i in range(env.mj_model.npair))}
+    default, condim3 = pair_dims(fc.make_env("FetchPush", "vmap", "")), pair_dims(fc.make_env("FetchPush", "vmap", "finger_condim=3"))
+    assert {n for n in default if default[n] != condim3[n]} == {n for n in default if "finger" in n}
+    assert {condim3[n] for n in condim3 if "finger" in n} == {3} and {default[n] for n in default if "finger" in n} == {4}
     env = fc.make_env("FetchPush", "vmap", "ls_iterations=4,iterations=6")
     assert (env.config.ls_iterations, env.config.iterations) == (4, 6)
     assert (env.mj_model.opt.ls_iterations, env.mj_model.opt.iterations) == (4, 6)

@@ -83,9 +83,9 @@ class FetchConfig(EnvConfig):
                 raise ValueError(f"Fetch: {name} must be a positive int, got {v!r}")
         if self.substeps > 200:
             raise ValueError(f"Fetch: substeps must be <= 200, got {self.substeps!r}")
-        if self.finger_condim not in FINGER_CONDIMS or isinstance(self.finger_condim, bool):
-            raise ValueError(f"Fetch: finger_condim must be one of {FINGER_CONDIMS} (0: MuJoCo's mix, 4), "
-                             f"got {self.finger_condim!r}")
+        if type(self.finger_condim) is not int or self.finger_condim not in FINGER_CONDIMS:
+            raise ValueError(f"Fetch: finger_condim must be one of {FINGER_CONDIMS} (0 keeps MuJoCo's mix, "
+                             f"which is 4), got {self.finger_condim!r}")
         for name in ("palm_contact", "weld_bias", "fast_kinematics", "exact_finger_table",
                      "exact_object_contacts"):
             if not isinstance(getattr(self, name), bool):
