@@ -243,8 +243,9 @@ def _explicit_pairs(spec: mujoco.MjSpec, ctx: BuildContext) -> None:
         pair.name = f"hid:{g1}|{g2}"
         # finger_condim 3 drops the fingers' torsional friction: 2 of 6 constraint rows per contact
         # slot (a speed lever; its parity in envs/fetch/README.md, "Levers with no env field").
-        finger = ctx.options.finger_condim and (g1 in FINGER_GEOMS or g2 in FINGER_GEOMS)
-        pair.condim = ctx.options.finger_condim if finger else mixed["condim"]
+        finger_pair = g1 in FINGER_GEOMS or g2 in FINGER_GEOMS
+        overridden = ctx.options.finger_condim != 0 and finger_pair  # 0 = MuJoCo's mix
+        pair.condim = ctx.options.finger_condim if overridden else mixed["condim"]
         pair.friction = mixed["friction"]
         pair.solref = mixed["solref"]
         pair.solimp = mixed["solimp"]
