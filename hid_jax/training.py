@@ -234,8 +234,15 @@ def compiled_apart(trainer: Trainer, mesh: jax.sharding.Mesh, abstract_runner: A
     Same values as the one-program chunk (tested), for a compile about as long as the slowest
     part's.  One device only: every value then has the one replicated placement, so the
     programs can be compiled ahead of time from shapes alone.  Unlike :func:`jitted`'s chunk,
-    nothing is cached: each call compiles again.
+    nothing is cached: each call compiles again.  :func:`run` calls the two stages,
+    :func:`lowered_apart` and :func:`compile_lowered`, itself.
     """
+    return compile_lowered(trainer, lowered_apart(trainer, mesh, abstract_runner))
+
+
+def lowered_apart(trainer: Trainer, mesh: jax.sharding.Mesh, abstract_runner: Any) -> list:
+    """The first stage of :func:`compiled_apart`: the parts and the evaluation traced and lowered
+    (each part's input is the previous one's output), not compiled; the evaluation last."""
     if parallel.num_shards(mesh) != 1:
         raise ValueError(f"compile_apart needs a one-device mesh, got {parallel.num_shards(mesh)} devices "
                          f"(the parts' placements are not worked out for several)")
@@ -244,8 +251,6 @@ def compiled_apart(trainer: Trainer, mesh: jax.sharding.Mesh, abstract_runner: A
                          "(build it with training.chunked_trainer)")
     rep = parallel.replicated(mesh)
     placed = lambda tree: jax.tree.map(lambda s: jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=rep), tree)
-    # Traced and lowered one after another (each part's input is the previous one's output), each
-    # once; then the XLA compiles, the long part, all at once.
     lowered, x = [], abstract_runner
     with jax.set_mesh(mesh):
         for part in trainer.iteration_parts:
@@ -253,9 +258,34 @@ def compiled_apart(trainer: Trainer, mesh: jax.sharding.Mesh, abstract_runner: A
             x = lowered[-1].out_info
         # the evaluation sees the runner an iteration returns (the scan invariant)
         lowered.append(jax.jit(jax.vmap(trainer.evaluate)).lower(placed(abstract_runner)))
+    return lowered
+
+
+def compile_lowered(trainer: Trainer, lowered: Sequence[Any]) -> Callable:
+    """The second stage of :func:`compiled_apart`: the XLA compiles, the long part, all at once."""
     with ThreadPoolExecutor(len(lowered)) as pool:
         *parts, evaluate = pool.map(lambda program: program.compile(), lowered)
-    stack_axis = 1 + trainer.stacked_axes  # where lax.scan puts the iteration axis: after seeds (and configs)
+    return _chunk_of(trainer, parts, evaluate)
+
+
+def apart_metrics(trainer: Trainer, lowered: Sequence[Any]) -> Any:
+    """The shapes of the chunk's metrics (as :func:`_chunk_of` stacks them) from
+    :func:`lowered_apart`'s outputs, without a second trace of the whole chunk (FetchPush PEHID
+    on a 2-core CPU: 135 s from ``run`` to the first XLA compile with it, 83 s without;
+    benchmarks/README.md)."""
+    _, metrics = lowered[-2].out_info  # an iteration's last part returns (runner, metrics)
+    axis = _stack_axis(trainer)
+    stacked = lambda s: jax.ShapeDtypeStruct(s.shape[:axis] + (trainer.config.eval_every,) + s.shape[axis:], s.dtype)
+    return {"train": jax.tree.map(stacked, metrics), **lowered[-1].out_info}
+
+
+def _stack_axis(trainer: Trainer) -> int:
+    return 1 + trainer.stacked_axes  # where lax.scan puts the iteration axis: after seeds (and configs)
+
+
+def _chunk_of(trainer: Trainer, parts: Sequence[Callable], evaluate: Callable) -> Callable:
+    """The host-side chunk over separately compiled parts: ``eval_every`` iterations, then the evaluation."""
+    stack_axis = _stack_axis(trainer)
 
     def chunk(runner):
         history = []
@@ -296,8 +326,12 @@ def run(trainer: Trainer, keys: jax.Array, on_chunk: Optional[Callable[[int, Dic
     init, chunk = jitted(trainer, mesh)
     keys = parallel.put(keys, parallel.replicated(mesh))  # the same seed keys in every process
     abstract = jax.eval_shape(init, keys)  # traced, not compiled: capacities checked, a refused resume costs no compile
-    with jax.set_mesh(mesh):
-        abstract_metrics = jax.eval_shape(chunk, abstract)[1]  # the batch sizes are checked here, before compiling
+    if compile_apart:  # the parts traced once, here: their outputs give the metrics' shapes
+        lowered = lowered_apart(trainer, mesh, abstract)
+        abstract_metrics = apart_metrics(trainer, lowered)
+    else:
+        with jax.set_mesh(mesh):
+            abstract_metrics = jax.eval_shape(chunk, abstract)[1]  # the batch sizes are checked here, before compiling
     shardings = parallel.runner_shardings(abstract, mesh, 1 + trainer.stacked_axes)
     # init's outputs may name a replicated leaf P(None) where the chunk's say P(): equal placements,
     # unequal jit cache keys.  One parallel.put gives every runner (fresh, restored) the chunk's.
@@ -321,7 +355,7 @@ def run(trainer: Trainer, keys: jax.Array, on_chunk: Optional[Callable[[int, Dic
             runner, start, history = fresh(), 0, []
     try:
         if compile_apart and start < trainer.num_chunks:  # after the restore: a refused resume compiles nothing
-            chunk = compiled_apart(trainer, mesh, abstract)
+            chunk = compile_lowered(trainer, lowered)
         # stopped before this run began (agreed, so no process enters the first chunk's collectives alone)
         early = _agreed_stop(stop_requested()) if start < trainer.num_chunks else None
         if early is not None:

@@ -23,7 +23,7 @@ import pytest
 
 import envs
 from experiments import common, plot
-from hid_jax import checkpoint, cli, runs, training
+from hid_jax import checkpoint, cli, parallel, runs, training
 from hid_jax.checkpoint import CheckpointError, Checkpointing
 from hid_jax.discrete import DiscreteConfig, make_train
 from tests import resume_job
@@ -139,8 +139,19 @@ def test_a_method_variant_checkpoints_and_resumes(tiny, reference, tmp_path):
 
 def test_compile_apart_resumes_into_the_same_run(tiny, reference, tmp_path):
     """Chunks compiled apart (training.compiled_apart), saved, resumed apart: the uninterrupted
-    one-program run, bit for bit; a trainer without iteration parts is refused by name."""
+    one-program run, bit for bit; a trainer without iteration parts is refused by name.  The
+    metrics' shapes that the resume restores into come from the lowered parts, not a second
+    trace of the whole chunk: the same tree, shapes and dtypes as that trace gives."""
     env, trainer, keys = tiny
+    mesh = parallel.make_mesh()
+    init, chunk = training.jitted(trainer, mesh)
+    abstract = jax.eval_shape(init, keys)
+    from_parts = training.apart_metrics(trainer, training.lowered_apart(trainer, mesh, abstract))
+    with jax.set_mesh(mesh):
+        one_program = jax.eval_shape(chunk, abstract)[1]
+    shape_of = lambda tree: jax.tree.map(lambda s: (s.shape, s.dtype), tree)
+    assert jax.tree.structure(from_parts) == jax.tree.structure(one_program)
+    assert shape_of(from_parts) == shape_of(one_program)
     training.run(shorter(trainer, 3), keys, checkpoint=spec(tmp_path, env), compile_apart=True)
     runner, metrics = training.run(trainer, keys, checkpoint=spec(tmp_path, env, resume=True), compile_apart=True)
     assert_same(resume_job.flat(runner), reference[0])
