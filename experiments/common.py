@@ -475,6 +475,9 @@ def write_outputs(run_dir: Path, experiment: str, config: Any, results: Dict[str
                   extra: Optional[Mapping[str, Any]] = None) -> Dict[str, Any]:
     """summary.json (schema in :mod:`hid_jax.runs`), curves.json and one PNG per figure.
 
+    The JSON files are written before the plots: matplotlib is the slow part, and a run killed
+    while it draws (a job's time limit) keeps its numbers.
+
     ``figures``: title -> {"file", "methods", "metric" ("eval_success" | "train_return" |
     "train_success" | "test_accuracy" | "test_recall"), "reference" (method -> paper value),
     "smooth", "x" ("episodes", the default, or "env_steps")}.  ``extra`` goes into
@@ -483,6 +486,7 @@ def write_outputs(run_dir: Path, experiment: str, config: Any, results: Dict[str
     """
     methods = {name: {k: v for k, v in r.items() if k != "curves"} for name, r in results.items()}
     curves_out: Dict[str, Any] = {}
+    plots = []  # (file, title, xlabel, ylabel, lines, reference), drawn once the JSON is on disk
     for title, fig in figures.items():
         chosen = [m for m in fig["methods"] if m in results]
         if not chosen:
@@ -515,11 +519,14 @@ def write_outputs(run_dir: Path, experiment: str, config: Any, results: Dict[str
         xlabel = {"episodes": "episodes", "env_steps": "env steps per seed"}[x_axis]
         # each line carries its axes, so experiments.plot can redraw the figure with the same labels
         curves_out[title] = {m: {**line, "xlabel": xlabel, "ylabel": ylabel} for m, line in lines.items()}
-        if runs.is_primary():
-            runs.plot_curves(run_dir / fig["file"], title, xlabel, ylabel, lines, fig.get("reference"))
+        plots.append((run_dir / fig["file"], title, xlabel, ylabel, lines, fig.get("reference")))
     if runs.is_primary():
         runs.write_json(run_dir / "curves.json", curves_out)
-    return runs.write_summary(run_dir, experiment, config, methods, wall_clock_s, extra)
+    summary = runs.write_summary(run_dir, experiment, config, methods, wall_clock_s, extra)
+    if runs.is_primary():
+        for plot in plots:
+            runs.plot_curves(*plot)
+    return summary
 
 
 def markdown_table(rows: Sequence[Mapping[str, Any]], columns: Sequence[str]) -> str:

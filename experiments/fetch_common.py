@@ -497,10 +497,10 @@ def main(task: str, experiment: str, methods: Mapping[str, Method], figure_keys:
     elif not at_paper_budget:
         heading += f"The paper's values are at {_k(paper_steps)} env steps; this run used {_k(exp.steps)}.\n\n"
     figs = {t: (f if at_paper_budget else {k: v for k, v in f.items() if k != "reference"}) for t, f in figures.items()}
+    if runs.is_primary():  # the table before the plots, which are the slow part
+        (run_dir / "results.md").write_text(heading + table)
     summary = common.write_outputs(run_dir, experiment, exp, results, time.time() - start, figs,
                                    extra={"task": task, "table": rows, "paper_env_steps": paper_steps})
-    if runs.is_primary():
-        (run_dir / "results.md").write_text(heading + table)
     runs.say(table, end="")
     runs.say(f"results in {run_dir}")
     return summary

@@ -391,6 +391,21 @@ def test_cli_resume_reads_the_saved_config(tmp_path, capsys):
 
 # ------------------------------------------------------------------ plots
 
+def test_write_outputs_saves_the_numbers_before_drawing(tiny, reference, tmp_path, monkeypatch):
+    """A run killed while matplotlib draws (a job's time limit) still has summary.json and curves.json."""
+    env, trainer, _ = tiny
+    _, _, metrics = reference
+    results = {"tiny": common.summarise(env, trainer.config, metrics, 1.0, 1)}
+    figures = {"Fig X": {"file": "figx.png", "metric": "eval_success", "methods": ["tiny"]}}
+    on_disk = []
+    monkeypatch.setattr(runs, "plot_curves", lambda path, *rest: on_disk.append(
+        sorted(p.name for p in tmp_path.iterdir())))
+    summary = common.write_outputs(tmp_path, "tinyexp", {"seeds": 2, "seed": 0}, results, 1.0, figures)
+    assert on_disk == [["curves.json", "summary.json"]]
+    assert json.loads((tmp_path / "summary.json").read_text())["methods"]["tiny"]["success_per_seed"] == \
+        summary["methods"]["tiny"]["success_per_seed"]
+
+
 def test_plot_cli_pools_run_folders(tiny, reference, tmp_path, capsys, monkeypatch):
     env, trainer, _ = tiny
     _, _, metrics = reference
