@@ -520,10 +520,9 @@ def write_outputs(run_dir: Path, experiment: str, config: Any, results: Dict[str
         # each line carries its axes, so experiments.plot can redraw the figure with the same labels
         curves_out[title] = {m: {**line, "xlabel": xlabel, "ylabel": ylabel} for m, line in lines.items()}
         plots.append((run_dir / fig["file"], title, xlabel, ylabel, lines, fig.get("reference")))
+    summary = runs.write_summary(run_dir, experiment, config, methods, wall_clock_s, extra)  # every process
     if runs.is_primary():
         runs.write_json(run_dir / "curves.json", curves_out)
-    summary = runs.write_summary(run_dir, experiment, config, methods, wall_clock_s, extra)
-    if runs.is_primary():
         for plot in plots:
             runs.plot_curves(*plot)
     return summary

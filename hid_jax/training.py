@@ -208,7 +208,7 @@ def jitted(trainer: Trainer, mesh: Optional[jax.sharding.Mesh] = None):
         except AttributeError:  # e.g. a bound method: no cache
             pass
     if mesh not in cached[1]:
-        place = lambda runner: _constrain(runner, parallel.runner_shardings(runner, mesh, 1 + trainer.stacked_axes))
+        place = lambda runner: _constrain(runner, parallel.runner_shardings(runner, mesh, _batch_axes(trainer)))
         rep = parallel.replicated(mesh)
 
         def init(keys):
@@ -274,18 +274,19 @@ def apart_metrics(trainer: Trainer, lowered: Sequence[Any]) -> Any:
     on a 2-core CPU: 135 s from ``run`` to the first XLA compile with it, 83 s without;
     benchmarks/README.md)."""
     _, metrics = lowered[-2].out_info  # an iteration's last part returns (runner, metrics)
-    axis = _stack_axis(trainer)
+    axis = _batch_axes(trainer)
     stacked = lambda s: jax.ShapeDtypeStruct(s.shape[:axis] + (trainer.config.eval_every,) + s.shape[axis:], s.dtype)
     return {"train": jax.tree.map(stacked, metrics), **lowered[-1].out_info}
 
 
-def _stack_axis(trainer: Trainer) -> int:
-    return 1 + trainer.stacked_axes  # where lax.scan puts the iteration axis: after seeds (and configs)
+def _batch_axes(trainer: Trainer) -> int:
+    """The runner's leading batch axes: seeds (and configs).  lax.scan stacks iterations right after them."""
+    return 1 + trainer.stacked_axes
 
 
 def _chunk_of(trainer: Trainer, parts: Sequence[Callable], evaluate: Callable) -> Callable:
     """The host-side chunk over separately compiled parts: ``eval_every`` iterations, then the evaluation."""
-    stack_axis = _stack_axis(trainer)
+    stack_axis = _batch_axes(trainer)
 
     def chunk(runner):
         history = []
@@ -332,7 +333,7 @@ def run(trainer: Trainer, keys: jax.Array, on_chunk: Optional[Callable[[int, Dic
     else:
         with jax.set_mesh(mesh):
             abstract_metrics = jax.eval_shape(chunk, abstract)[1]  # the batch sizes are checked here, before compiling
-    shardings = parallel.runner_shardings(abstract, mesh, 1 + trainer.stacked_axes)
+    shardings = parallel.runner_shardings(abstract, mesh, _batch_axes(trainer))
     # init's outputs may name a replicated leaf P(None) where the chunk's say P(): equal placements,
     # unequal jit cache keys.  One parallel.put gives every runner (fresh, restored) the chunk's.
     fresh = lambda: parallel.put(init(keys), shardings)
