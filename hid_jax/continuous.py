@@ -399,11 +399,22 @@ def make_train(env: GoalEnv, config: ContinuousConfig, eval_key: Optional[jax.Ar
         obs_norm, goal_norm = episode_normalizer_update(runner.obs_norm, runner.goal_norm, env, episodes, t_len, her_weights)
         return runner.replace(obs_norm=obs_norm, goal_norm=goal_norm)
 
+    def fresh_error(bundle):
+        """Per pair: the HID net's squared error on pairs no gradient step has seen yet (the HID loss's
+        own terms), with this iteration's normalisers, as the updates will see them."""
+        actor, hid_params, obs_norm, goal_norm = bundle
+
+        def error(obs, action):
+            u = actor_net.apply(actor if c.shared_network else hid_params, features(obs_norm, goal_norm, obs))
+            return losses.hid_squared_error(u, to_unit(rows(action)))
+        return error
+
     def relabel_and_test(runner: Runner, episodes, key):
+        bundle = bundle_of(runner)
         return hidlib.relabel_test_store(env, runner.hid_buffer, episodes, runner.schedule.k, key, test=c.test,
                                          k_max=c.k_max, slot_per_k=pchid, greedy=hid_policy,
-                                         params=bundle_of(runner), test_fraction=c.test_fraction,
-                                         effect_tolerance=c.effect_tolerance)
+                                         params=bundle, test_fraction=c.test_fraction,
+                                         effect_tolerance=c.effect_tolerance, fresh_error=fresh_error(bundle))
 
     # ---------------------------------------------------------------- one gradient step
     def critic_loss_fn(critic, runner: Runner, x, u, reward, terminal, next_x):

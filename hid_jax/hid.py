@@ -412,15 +412,27 @@ def test_quality(accepted: jax.Array, truth: jax.Array, considered: jax.Array) -
     }
 
 
+# Every per-batch (numerator, denominator) pair that is pooled before dividing: the TEST's quality
+# and the HID loss of fresh pairs (:func:`relabel_test_store`'s ``fresh_error``).
+POOLED_RATIOS = {**TEST_QUALITY_COUNTS, "hid_loss_fresh": ("hid_fresh_error", "hid_fresh_pairs")}
+
+
+def pooled_ratios(sums: Dict[str, Any], table: Dict[str, Tuple[str, str]] = POOLED_RATIOS
+                  ) -> Dict[str, Optional[float]]:
+    """Each ratio of ``table`` whose two sums are in ``sums``, both summed over every batch given
+    (any array shape) before dividing; None where the denominator is 0."""
+    out: Dict[str, Optional[float]] = {}
+    for name, (num, den) in table.items():
+        if num in sums and den in sums:
+            total = float(np.sum(sums[den]))
+            out[name] = float(np.sum(sums[num])) / total if total > 0 else None
+    return out
+
+
 def pooled_test_quality(counts: Dict[str, Any]) -> Dict[str, Optional[float]]:
     """Accuracy and recall from :func:`test_quality`'s counts summed over every batch given
     (any array shape); None where no pair was judged (or none was truly k-step)."""
-    out: Dict[str, Optional[float]] = {}
-    for name, (num, den) in TEST_QUALITY_COUNTS.items():
-        if num in counts and den in counts:
-            total = float(np.sum(counts[den]))
-            out[name] = float(np.sum(counts[num])) / total if total > 0 else None
-    return out
+    return pooled_ratios(counts, TEST_QUALITY_COUNTS)
 
 
 def store_accepted(env: GoalEnv, buffer: replay.ItemBuffer, cands: Candidates, passed: jax.Array, k_max: int,
@@ -453,7 +465,8 @@ def relabel_test_store(env: GoalEnv, buffer: replay.ItemBuffer, episodes: Episod
                        key: jax.Array, *, test: str, k_max: int, slot_per_k: bool,
                        greedy: Optional[Policy] = None, params: Any = None, test_fraction: float = 1.0,
                        novelty: Optional[Callable[[Dict[str, jax.Array], jax.Array], jax.Array]] = None,
-                       rnd_threshold: float = 0.0, effect_tolerance: float = 0.0
+                       rnd_threshold: float = 0.0, effect_tolerance: float = 0.0,
+                       fresh_error: Optional[Callable[[Dict[str, jax.Array], jax.Array], jax.Array]] = None
                        ) -> Tuple[replay.ItemBuffer, Dict[str, jax.Array]]:
     """One iteration's HID data, as every trainer makes it: the k-step candidates of ``episodes``
     (k <= ``k_active``), ``test`` on them, the accepted ones into ``buffer`` (:func:`store_accepted`).
@@ -462,6 +475,11 @@ def relabel_test_store(env: GoalEnv, buffer: replay.ItemBuffer, episodes: Episod
     per-row relative novelty of candidate observations (:func:`rnd_relative_novelty` with its nets bound).
     ``effect_tolerance`` > 0 also requires :func:`action_effect_test` (continuous actions; the
     pairs it removes from those the TEST passed are reported as ``effect_rejected``).
+    ``fresh_error(obs, action)``: the HID net's per-row loss on candidate observations (s_t relabelled
+    to g') and their actions; its sum over the accepted pairs, before any gradient step has seen
+    them, is reported as ``hid_fresh_error`` beside their count ``hid_fresh_pairs`` (pooled:
+    ``hid_loss_fresh``, :func:`pooled_ratios`).  Next to the training HID loss, drawn from pairs
+    trained on before, it shows whether the net generalises to new pairs or memorises its buffer.
     """
     cands = make_candidates(env, episodes, k_max, k_active)
     if test == "interaction":
@@ -478,17 +496,22 @@ def relabel_test_store(env: GoalEnv, buffer: replay.ItemBuffer, episodes: Episod
         passed = one_step_test(cands)
     else:
         raise ValueError(f"relabel_test_store: unknown test {test!r}, expected one of {TESTS}")
-    effect_metrics = {}
+    extra = {}  # the effect filter's and the fresh pairs' figures
     if effect_tolerance > 0:
         # a key of its own, folded in so that the TEST's draws stay those of a run without it
         among = cands.valid & ~cands.trivial & passed
         effect = action_effect_test(env, jax.random.fold_in(key, 1), cands, episodes, k_max, effect_tolerance,
                                     test_fraction, among=among)
-        effect_metrics["effect_rejected"] = jnp.sum(among & ~effect).astype(jnp.float32)
+        extra["effect_rejected"] = jnp.sum(among & ~effect).astype(jnp.float32)
         passed = effect
+    if fresh_error is not None:
+        accepted = cands.valid & ~cands.trivial & passed  # what store_accepted keeps
+        error = fresh_error(candidate_obs(env, cands), cands.action)
+        extra["hid_fresh_error"] = jnp.sum(jnp.where(accepted, error, 0.0))
+        extra["hid_fresh_pairs"] = jnp.sum(accepted).astype(jnp.float32)
     buffer, metrics = store_accepted(env, buffer, cands, passed, k_max, slot_per_k,
                                      tested_fraction=test_fraction if test == "interaction" else None)
-    return buffer, {**metrics, **effect_metrics}
+    return buffer, {**metrics, **extra}
 
 
 # --------------------------------------------------------------------------- PCHID's K

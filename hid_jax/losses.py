@@ -27,9 +27,14 @@ def hid_cross_entropy(logits, action, mask=None):
     return masked_mean(ce, mask)
 
 
+def hid_squared_error(predicted_action, action):
+    """Per row: the squared error summed over the action dims (what :func:`hid_mse` averages)."""
+    return jnp.sum((predicted_action - action) ** 2, axis=-1)
+
+
 def hid_mse(predicted_action, action, mask=None):
     """HID loss for continuous actions (Eq. 2/3 of the paper): squared error."""
-    return masked_mean(jnp.sum((predicted_action - action) ** 2, axis=-1), mask)
+    return masked_mean(hid_squared_error(predicted_action, action), mask)
 
 
 def intrinsic_reward(hid_logits, action, kind: str, scale: float):

@@ -42,7 +42,7 @@ import jax
 import numpy as np
 
 from hid_jax import checkpoint, parallel
-from hid_jax.hid import pooled_test_quality
+from hid_jax.hid import pooled_ratios
 
 
 class RunDirExists(SystemExit):
@@ -345,8 +345,8 @@ class MetricsLog:
     A JSON line holds method, chunk (evaluations done), episodes, env_steps, the eval
     success (mean, std, per seed), the mean of every training metric of the chunk
     (``train_<name>``, e.g. ``train_return_mean`` / ``k_mean`` for the last K; the TEST's
-    ``train_test_accuracy`` / ``train_test_recall`` are pooled from the chunk's counts instead,
-    None where it judged nothing: ``hid.pooled_test_quality``) and wall_s
+    ``train_test_accuracy`` / ``train_test_recall`` and the fresh pairs' ``train_hid_loss_fresh``
+    are pooled from the chunk's sums instead, None where there was nothing: ``hid.pooled_ratios``) and wall_s
     (training time of this method, carried over a resume), and the seed mean of any other
     ``eval_<name>`` figure of the chunk.  Thread-safe: several methods
     may share one run folder.  ``tensorboard=True`` also writes scalars to RUN_DIR/tb/METHOD.
@@ -393,7 +393,7 @@ class MetricsLog:
         for name, v in train.items():
             if name not in ("episode_return", "episode_success", "k") and v.ndim == 2:
                 rec["train_" + name] = float(v.mean())
-        for name, value in pooled_test_quality(train).items():  # over the chunk's iterations and seeds
+        for name, value in pooled_ratios(train).items():  # over the chunk's iterations and seeds
             rec["train_" + name] = value
         for name, v in further_evaluation_metrics(m).items():
             rec[name] = float(np.mean(v))

@@ -290,6 +290,40 @@ def test_stages_compose_to_one_iteration(point):
     assert float(st["evaluate"](r)["eval_success"]) == float(metrics["eval_success"])
 
 
+@pytest.mark.parametrize("combine", ["joint", "average"])
+def test_fresh_hid_error_is_the_hid_nets_error_on_the_pairs_just_kept(point, combine, tmp_path):
+    """``hid_fresh_error``: the squared error, before any update, of the net HID trains (the shared
+    actor when joint, the HID net under averaged outputs) on exactly the pairs the TEST kept; the
+    metrics log pools it over the chunk as ``train_hid_loss_fresh``."""
+    from hid_jax.continuous import Actor
+    from hid_jax.runs import MetricsLog
+
+    config = ContinuousConfig(**{**BASE, "num_iterations": 1, "eval_every": 1, "updates_per_iteration": 2},
+                              her_prob=0.8, hid="pehid", k_max=2, test="interaction", combine=combine,
+                              hid_weight=0.5)
+    trainer = make_train(point, config)
+    start = trainer.init(jax.random.key(0))
+    st = {name: jax.jit(fn) for name, fn in trainer.stages.items()}
+    r, episodes, _ = st["collect"](start, jax.random.key(1))
+    r, m = st["relabel_test_store"](r, episodes, jax.random.key(2))
+    n = int(r.hid_buffer.size[0])  # the buffer was empty: it holds exactly this iteration's pairs
+    assert n > 0 and float(m["hid_fresh_pairs"]) == n == float(np.sum(m["accepted_per_k"]))
+    items = jax.tree.map(lambda x: x[0, :n], r.hid_buffer.data)
+    obs = hidlib.item_obs(point, items)
+    x = jnp.concatenate([normalize(r.obs_norm, obs["observation"], config.norm_clip, config.norm_eps),
+                         normalize(r.goal_norm, obs["desired_goal"], config.norm_clip, config.norm_eps)], axis=-1)
+    net = r.actor if combine == "joint" else r.hid_params
+    u = Actor(2, tuple(config.hidden)).apply(net, x)
+    expected = float(np.sum((np.asarray(u) - np.asarray(items["action"])) ** 2))  # the box is [-1, 1]^2
+    np.testing.assert_allclose(float(m["hid_fresh_error"]), expected, rtol=1e-4)
+    _, chunk = jax.jit(trainer.chunk)(start)
+    line = MetricsLog(tmp_path, "m", config.num_envs, config.num_envs * point.spec.episode_length).record(
+        0, jax.tree.map(lambda v: v[None], chunk))
+    train = chunk["train"]
+    np.testing.assert_allclose(line["train_hid_loss_fresh"],
+                               float(np.sum(train["hid_fresh_error"]) / np.sum(train["hid_fresh_pairs"])), rtol=1e-6)
+
+
 def test_chunk_does_not_retrace(point):
     config = ContinuousConfig(**{**BASE, "num_iterations": 6, "eval_every": 2, "updates_per_iteration": 2},
                               her_prob=0.8, hid="pchid", k_max=2, test="interaction", combine="joint")

@@ -266,6 +266,30 @@ def test_relabel_test_store_with_the_action_effect_test():
     np.testing.assert_allclose(np.asarray(buf.data["action"][0, :2]), [[1.0, 0.0], [0.5, 0.0]])
 
 
+def test_relabel_test_store_reports_the_hid_error_on_the_fresh_pairs():
+    """``fresh_error`` is summed over exactly the accepted pairs (here the one-step TEST's t = 0, 2, 3
+    at k = 1), on s_t relabelled to g' = m(s_{t+1}) and a_t."""
+    env, eps = point_path()
+    buf0 = replay.item_buffer_init(hidlib.hid_item_shapes(env, eps), num_slots=1, capacity=16)
+    store = lambda error: hidlib.relabel_test_store(env, buf0, eps, jnp.int32(2), jax.random.key(0), test="one_step",
+                                                    k_max=2, slot_per_k=False, fresh_error=error)
+    # a net that always says 0: the error is |a_t|^2, 1 + 0.25 + 0.16
+    _, metrics = store(lambda obs, action: jnp.sum(action ** 2, axis=-1))
+    np.testing.assert_allclose(float(metrics["hid_fresh_error"]), 1.41, rtol=1e-6)
+    assert float(metrics["hid_fresh_pairs"]) == float(np.sum(metrics["accepted_per_k"])) == 3.0
+    np.testing.assert_allclose(hidlib.pooled_ratios(metrics)["hid_loss_fresh"], 1.41 / 3, rtol=1e-6)
+    # the observation is s_t with g' as its goal: g' - m(s_t) is a_t's own move, 0.2, 0.1 and 0.08
+    _, metrics = store(lambda obs, action: jnp.sum((obs["desired_goal"] - obs["achieved_goal"]) ** 2, axis=-1))
+    np.testing.assert_allclose(float(metrics["hid_fresh_error"]), 0.04 + 0.01 + 0.0064, rtol=1e-5)
+    _, plain = store(None)
+    assert "hid_fresh_error" not in plain and "hid_loss_fresh" not in hidlib.pooled_ratios(plain)
+    # pooled over batches: sums first; a batch with no fresh pair has no ratio
+    none = {"hid_fresh_error": jnp.zeros(()), "hid_fresh_pairs": jnp.zeros(())}
+    assert hidlib.pooled_ratios(none) == {"hid_loss_fresh": None}
+    both = jax.tree.map(lambda a, b: jnp.stack([a, b]), {k: metrics[k] for k in none}, none)
+    np.testing.assert_allclose(hidlib.pooled_ratios(both)["hid_loss_fresh"], 0.0564 / 3, rtol=1e-5)
+
+
 def test_effect_tolerance_is_validated():
     from hid_jax.continuous import ContinuousConfig
     from hid_jax.ppo import PPOConfig
