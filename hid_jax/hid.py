@@ -479,7 +479,8 @@ def relabel_test_store(env: GoalEnv, buffer: replay.ItemBuffer, episodes: Episod
     to g') and their actions; its sum over the accepted pairs, before any gradient step has seen
     them, is reported as ``hid_fresh_error`` beside their count ``hid_fresh_pairs`` (pooled:
     ``hid_loss_fresh``, :func:`pooled_ratios`).  Next to the training HID loss, drawn from pairs
-    trained on before, it shows whether the net generalises to new pairs or memorises its buffer.
+    trained on before, it shows whether the net generalises to new pairs or memorises its buffer
+    (a training loss far below it; the fresh pairs come from the current behaviour only).
     """
     cands = make_candidates(env, episodes, k_max, k_active)
     if test == "interaction":
