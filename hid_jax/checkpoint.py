@@ -415,6 +415,15 @@ class Manager:
         runner_target = [target(jax.eval_shape(jax.random.key_data, x) if i in key_leaves else x, sh)
                          for i, (x, sh) in enumerate(zip(runner_leaves, runner_shardings))]
         metric_leaves, metric_def = jax.tree_util.tree_flatten(abstract_metrics)
+        saved = saved_metrics(self.directory, step)
+        now = [jax.ShapeDtypeStruct(x.shape, x.dtype) for x in metric_leaves]
+        if saved is not None and saved != now:
+            # The metric history is saved by leaf order, not by name: say what differs before orbax does.
+            raise CheckpointError(
+                f"checkpoint {where} holds a metric history of {len(saved)} leaves, this run's chunk reports "
+                f"{len(now)}{'' if len(saved) != len(now) else ' of other shapes'}: it was written by a hid-jax "
+                f"whose training metrics differ (one added or removed since); finish it with that version, "
+                f"or start the run afresh")
         history_target = [target(jax.ShapeDtypeStruct((x.shape[0], step) + tuple(x.shape[1:]), x.dtype),
                                  metric_sharding or device) for x in metric_leaves]
         try:

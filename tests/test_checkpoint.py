@@ -9,6 +9,7 @@ compiles.
 import dataclasses
 import json
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -18,6 +19,7 @@ from pathlib import Path
 from typing import Tuple
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -191,6 +193,15 @@ def test_incompatible_checkpoints_are_refused(tiny, saved_run, tmp_path):
         training.run(trainer, jax.random.split(jax.random.key(1), 2), checkpoint=spec(saved_run, env, resume=True))
     with pytest.raises(CheckpointError, match="chunk 3, beyond this run's 2 chunks"):
         training.run(shorter(trainer, 2), keys, checkpoint=spec(saved_run, env, resume=True))
+    # a checkpoint from a version whose chunk reported other metrics (the history is saved by leaf order)
+    def chunk_with_a_new_metric(runner):
+        runner, metrics = trainer.chunk(runner)
+        return runner, {**metrics, "train": {**metrics["train"], "a_new_metric": jnp.zeros(())}}
+    with pytest.raises(CheckpointError, match=r"metric history of \d+ leaves, this run's chunk reports \d+: "
+                                              r"it was written by a hid-jax whose training metrics differ") as err:
+        training.run(trainer._replace(chunk=chunk_with_a_new_metric), keys, checkpoint=spec(saved_run, env, resume=True))
+    saved, now = map(int, re.search(r"of (\d+) leaves, .* reports (\d+)", str(err.value)).groups())
+    assert now == saved + 1
     # a fresh run never overwrites existing checkpoints
     with pytest.raises(CheckpointError, match="already holds checkpoints"):
         training.run(trainer, keys, checkpoint=spec(saved_run, env))

@@ -43,7 +43,8 @@ def check_common(r: dict, kind: str):
     # 4 devices == 1 device with the same total batch, up to the order of float sums
     # (largest seen: 1.2e-7 discrete; 3.1e-5 continuous, in the normaliser's sum of squares ~ 1e2)
     assert r["max_scaled_diff"] < 1e-5 and r["max_abs_diff"] < 1e-3, (r["worst_leaf"], r["max_abs_diff"])
-    assert r["max_abs_diff_metrics"] < 1e-5
+    # metrics relative to their size: a summed one (hid_fresh_error, ~1e2) differs by its float32 ulp
+    assert r["max_scaled_diff_metrics"] < 1e-6, r["worst_metric"]
     assert r["int_leaves_equal"], r["int_mismatch"]  # buffers, actions, counters, K: exactly equal
     # placement after a chunk: buffer data in 4 shards, params / optimiser / scalars replicated
     assert r["buffer_leaves"] and all(v == [DEVICES, False] for v in r["buffer_leaves"].values()), r["buffer_leaves"]
@@ -70,7 +71,7 @@ def test_discrete_four_devices_match_one(tmp_path):
     assert r["distributed_noop"] is False
     assert "compile_apart needs a one-device mesh, got 4 devices" in r["compile_apart_error"]
     assert r["sweep_buffer_shards"] == [DEVICES]
-    assert r["sweep_max_abs_diff_metrics"] < 1e-5 and r["sweep_first_vs_alone"] < 1e-4
+    assert r["sweep_max_scaled_diff_metrics"] < 1e-6 and r["sweep_first_vs_alone"] < 1e-4
 
 
 def test_continuous_four_devices_match_one(tmp_path):
@@ -141,7 +142,8 @@ def _job(kind: str, out: Path) -> dict:
     result["worst_leaf"] = max(diffs, key=diffs.get)
     result["max_abs_diff"] = diffs[result["worst_leaf"]]
     result["max_scaled_diff"] = max(_maxdiff(f4[k], f1[k], scaled=True) for k in f4)  # |a - b| / (1 + |b|)
-    result["max_abs_diff_metrics"] = max(_maxdiff(m4[k], m1[k]) for k in m4)
+    result["worst_metric"] = max(m4, key=lambda k: _maxdiff(m4[k], m1[k], scaled=True))
+    result["max_scaled_diff_metrics"] = _maxdiff(m4[result["worst_metric"]], m1[result["worst_metric"]], scaled=True)
     ints = [k for k in f4 if not np.issubdtype(f4[k].dtype, np.floating)]
     mismatch = [k for k in ints if not np.array_equal(f4[k], f1[k])]
     result["int_leaves_equal"], result["int_mismatch"] = not mismatch, mismatch
@@ -184,7 +186,7 @@ def _job(kind: str, out: Path) -> dict:
         runner_s4, metrics_s4 = training.run(pair, keys, mesh=mesh4)
         _, metrics_s1 = training.run(pair, keys, devices=jax.devices()[:1])
         s4, s1 = flat(metrics_s4), flat(metrics_s1)
-        result["sweep_max_abs_diff_metrics"] = max(_maxdiff(s4[k], s1[k]) for k in s4)
+        result["sweep_max_scaled_diff_metrics"] = max(_maxdiff(s4[k], s1[k], scaled=True) for k in s4)
         first = flat(sweep.split(metrics_s4, 2)[0])
         result["sweep_first_vs_alone"] = max(_maxdiff(first[k], m4[k]) for k in m4)
         result["sweep_buffer_shards"] = sorted({v[0] for k, v in parallel.describe(runner_s4).items()

@@ -76,7 +76,9 @@ def test_two_processes_match_one(tmp_path, kind):
     worst = max(floats, key=diff)
     print(f"largest difference to the reference: {diff(worst):.3g} in {worst}")
     assert diff(worst) < 1e-3 and max(diff(k, True) for k in floats) < 1e-5, (worst, diff(worst))
-    assert max(diff(k) for k in floats if k.startswith("metrics")) < 1e-5
+    # metrics relative to their size: a summed one (hid_fresh_error, ~1e2) differs by its float32 ulp
+    worst_metric = max((k for k in floats if k.startswith("metrics")), key=lambda k: diff(k, True))
+    assert diff(worst_metric, True) < 1e-6, (worst_metric, diff(worst_metric))
     assert [k for k in ints if not np.array_equal(w0[k], ref[k])] == []  # buffers, actions, counters, K, keys
     assert any("hid_buffer.data" in k for k in ref) and any("replay.data" in k for k in ref)
     trained = {"discrete": ("td_loss", "hid_loss"), "continuous": ("critic_loss", "hid_loss")}[kind]
