@@ -77,11 +77,24 @@ class Discrete:
 
 @dataclasses.dataclass(frozen=True)
 class Box:
-    """Continuous actions in ``[low, high]^shape`` (float32)."""
+    """Continuous actions in ``[low, high]^shape`` (float32).
+
+    ``inert``: indices (into a flat action) of the dims the dynamics ignore, e.g. the gripper of
+    FetchReach / Push / Slide, held shut by ``block_gripper``.  Nothing can be inferred about them
+    from a transition, so an inverse-dynamics loss may leave them out (``hid_inert_actions``).
+    """
 
     low: float
     high: float
     shape: Tuple[int, ...]
+    inert: Tuple[int, ...] = ()
+
+    def __post_init__(self):
+        size = 1
+        for n in self.shape:
+            size *= n
+        if len(set(self.inert)) != len(self.inert) or any(not 0 <= i < size for i in self.inert):
+            raise ValueError(f"Box.inert must be distinct indices in [0, {size}), got {self.inert!r}")
 
 
 ActionSpace = Union[Discrete, Box]

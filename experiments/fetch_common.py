@@ -37,7 +37,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from experiments import common
-from hid_jax import replay, runs, training
+from hid_jax import losses, replay, runs, training
 from hid_jax.cli import field, parse_config
 
 EPISODE_LENGTH = 50  # every Fetch task (gymnasium-robotics' max_episode_steps)
@@ -192,6 +192,9 @@ class FetchExperiment(common.PCHIDExperimentConfig):
                                          "the object's end >= this many metres (hid.action_effect_test; 0 = off)")
     hid_sampling: str = field("items", "PCHID's buffers B_1..B_K: 'items' samples their union uniformly, "
                                        "'slots' each B_k equally often (PEHID has one buffer)")
+    hid_inert_actions: str = field("fit", "beyond the paper: 'skip' leaves the gripper's a[3] out of the HID loss "
+                                          "where block_gripper makes the dynamics ignore it (Reach, Push, Slide; "
+                                          "an error on PickAndPlace), 'fit' keeps every dim as the paper does")
     hid_weight: float = field(1.0, "weight of the HID loss in the joint methods")
     physics: str = field("", "Fetch physics overrides, comma-separated k=v of FetchConfig's "
                              f"{', '.join(PHYSICS_FIELDS)}, or 'fast' (envs.fetch.FAST_PHYSICS: 10 substeps, "
@@ -220,6 +223,9 @@ class FetchExperiment(common.PCHIDExperimentConfig):
             raise ValueError(f"--effect-tolerance must be >= 0 (0 = off), got {self.effect_tolerance}")
         if self.hid_sampling not in replay.SLOT_SAMPLING:
             raise ValueError(f"--hid-sampling must be one of {replay.SLOT_SAMPLING}, got {self.hid_sampling!r}")
+        if self.hid_inert_actions not in losses.HID_INERT_ACTIONS:
+            raise ValueError(f"--hid-inert-actions must be one of {losses.HID_INERT_ACTIONS}, "
+                             f"got {self.hid_inert_actions!r}")
         if self.hid_weight < 0:
             raise ValueError(f"--hid-weight must be >= 0, got {self.hid_weight}")
         if self.replay_transitions < 0:
@@ -258,7 +264,7 @@ def method_config(method: Method, exp: FetchExperiment) -> Any:
     values.update(method.overrides)
     if values.get("hid", "none") != "none":
         values.update(k_max=exp.k_max, test_fraction=exp.test_fraction, hid_sampling=exp.hid_sampling,
-                      effect_tolerance=exp.effect_tolerance,
+                      effect_tolerance=exp.effect_tolerance, hid_inert_actions=exp.hid_inert_actions,
                       **exp.curriculum())
         if values.get("rl") != "none" and values.get("combine", "joint") == "joint":
             values["hid_weight"] = exp.hid_weight
@@ -438,6 +444,11 @@ def main(task: str, experiment: str, methods: Mapping[str, Method], figure_keys:
     class Options(config_class):
         def validate(self) -> None:
             super().validate()
+            from envs.fetch.model import TASKS
+
+            if self.hid_inert_actions == "skip" and not TASKS[task].block_gripper:
+                raise ValueError(f"--hid-inert-actions skip: {task} moves its gripper (no block_gripper), so no "
+                                 f"action dim is inert; use 'fit'")
             variants = with_variants(self.methods, methods)
             common.validate_methods(select(self, variants, figure_keys), lambda name: method_config(variants[name], self))
 

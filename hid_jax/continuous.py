@@ -89,6 +89,7 @@ class ContinuousConfig(MethodFlags):
     test: str = "interaction"
     test_fraction: float = 1.0  # Interaction TEST: share of each k's pairs rolled (hid.interaction_test)
     effect_tolerance: float = 0.0  # > 0: keep a pair only if a_t moved its end >= this (hid.action_effect_test)
+    hid_inert_actions: str = "fit"  # "skip": the HID loss leaves out the dims the env marks inert (Box.inert)
     k_max: int = 1
     combine: str = "joint"
     hid_weight: float = 1.0  # joint: weight of the HID loss ("alternate": of its step's rate); average: w
@@ -293,6 +294,7 @@ def make_train(env: GoalEnv, config: ContinuousConfig, eval_key: Optional[jax.Ar
     center, half = (space.high + space.low) / 2.0, (space.high - space.low) / 2.0
     to_unit = lambda a: (a - center) / half
     from_unit = lambda u: (center + half * u).reshape(u.shape[:1] + space.shape)
+    hid_dims = losses.fitted_action_dims(space, c.hid_inert_actions)  # None: every dim
 
     eval_key = jax.random.key(10_007) if eval_key is None else eval_key
     eval_states = jax.vmap(env.reset)(jax.random.split(eval_key, c.eval_episodes))
@@ -406,7 +408,7 @@ def make_train(env: GoalEnv, config: ContinuousConfig, eval_key: Optional[jax.Ar
 
         def error(obs, action):
             u = actor_net.apply(actor if c.shared_network else hid_params, features(obs_norm, goal_norm, obs))
-            return losses.hid_squared_error(u, to_unit(rows(action)))
+            return losses.hid_squared_error(u, to_unit(rows(action)), hid_dims)
         return error
 
     def relabel_and_test(runner: Runner, episodes, key):
@@ -431,11 +433,11 @@ def make_train(env: GoalEnv, config: ContinuousConfig, eval_key: Optional[jax.Ar
         out = actor_net.apply(actor, both)
         pi = out[:b]
         rl = losses.actor_loss(critic_net.apply(critic, x, pi), pi, c.action_l2)
-        hid_loss = losses.hid_mse(out[b:], hid_u, hid_valid) if summed else jnp.zeros(())
+        hid_loss = losses.hid_mse(out[b:], hid_u, hid_valid, hid_dims) if summed else jnp.zeros(())
         return rl + c.hid_weight * hid_loss, (rl, hid_loss)
 
     def hid_loss_fn(hid_params, x, u, valid):
-        return losses.hid_mse(actor_net.apply(hid_params, x), u, valid)
+        return losses.hid_mse(actor_net.apply(hid_params, x), u, valid, hid_dims)
 
     def polyak_update(due, target, online):
         return jax.tree.map(lambda t, p: jnp.where(due, c.polyak * t + (1.0 - c.polyak) * p, t), target, online)

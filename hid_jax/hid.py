@@ -34,7 +34,7 @@ import optax
 from flax import struct
 
 from envs.core import GoalEnv
-from hid_jax import replay
+from hid_jax import losses, replay
 from hid_jax.networks import flat_features
 from hid_jax.rollout import Episodes, Policy, first_success_step, goal_free_obs
 
@@ -85,6 +85,11 @@ class MethodFlags:
             bad("effect_tolerance", "must be a finite number >= 0 (0 = off)")
         if tolerance > 0 and not self.uses_hid:
             bad("effect_tolerance", "filters HID pairs: it needs hid != 'none'")
+        inert = getattr(self, "hid_inert_actions", "fit")  # the continuous trainers' (losses.fitted_action_dims)
+        if inert not in losses.HID_INERT_ACTIONS:
+            bad("hid_inert_actions", f"must be one of {losses.HID_INERT_ACTIONS}")
+        if inert != "fit" and not self.uses_hid:
+            bad("hid_inert_actions", "shapes the HID loss: it needs hid != 'none'")
 
     def checked_action_space(self, env: GoalEnv, space_type: type, trainer: str):
         """Validate the config against ``env`` for ``make_train`` of ``trainer``; the action space.

@@ -27,14 +27,36 @@ def hid_cross_entropy(logits, action, mask=None):
     return masked_mean(ce, mask)
 
 
-def hid_squared_error(predicted_action, action):
-    """Per row: the squared error summed over the action dims (what :func:`hid_mse` averages)."""
-    return jnp.sum((predicted_action - action) ** 2, axis=-1)
+def hid_squared_error(predicted_action, action, dims=None):
+    """Per row: the squared error summed over the action dims (what :func:`hid_mse` averages);
+    ``dims`` (action_dim,) weighs each dim (0 leaves it out, see :func:`fitted_action_dims`)."""
+    err = (predicted_action - action) ** 2
+    return jnp.sum(err if dims is None else err * dims, axis=-1)
 
 
-def hid_mse(predicted_action, action, mask=None):
+def hid_mse(predicted_action, action, mask=None, dims=None):
     """HID loss for continuous actions (Eq. 2/3 of the paper): squared error."""
-    return masked_mean(hid_squared_error(predicted_action, action), mask)
+    return masked_mean(hid_squared_error(predicted_action, action, dims), mask)
+
+
+HID_INERT_ACTIONS = ("fit", "skip")
+
+
+def fitted_action_dims(space, inert_actions: str):
+    """The ``dims`` weights (flat action dims) of the HID loss: None (every dim) for ``"fit"``; for ``"skip"``, 0 on the
+    dims ``space.inert`` names (the dynamics ignore them, so their label is the behaviour's noise,
+    which the HID net can only memorise), 1 elsewhere."""
+    if inert_actions not in HID_INERT_ACTIONS:
+        raise ValueError(f"hid_inert_actions must be one of {HID_INERT_ACTIONS}, got {inert_actions!r}")
+    if inert_actions == "fit":
+        return None
+    if not space.inert:
+        raise ValueError("hid_inert_actions='skip': this env's action space marks no dim inert (Box.inert is "
+                         "empty), so nothing would be skipped; use 'fit'")
+    size = 1
+    for n in space.shape:
+        size *= n
+    return jnp.ones((size,), jnp.float32).at[jnp.asarray(space.inert)].set(0.0)  # over the flat action
 
 
 def intrinsic_reward(hid_logits, action, kind: str, scale: float):

@@ -115,6 +115,7 @@ class PPOConfig(MethodFlags):
     test: str = "interaction"
     test_fraction: float = 1.0  # Interaction TEST: share of each k's pairs rolled (hid.interaction_test)
     effect_tolerance: float = 0.0  # > 0: keep a pair only if a_t moved its end >= this (hid.action_effect_test)
+    hid_inert_actions: str = "fit"  # "skip": the HID loss leaves out the dims the env marks inert (Box.inert)
     k_max: int = 1
     combine: str = "joint"
     hid_weight: float = 1.0  # joint: scales the HID step; average: weight w of the HID action
@@ -266,6 +267,7 @@ def make_train(env: GoalEnv, config: PPOConfig, eval_key: Optional[jax.Array] = 
     center, half = (space.high + space.low) / 2.0, (space.high - space.low) / 2.0
     to_unit = lambda a: (a.reshape(a.shape[0], -1) - center) / half
     from_unit = lambda u: (center + half * u).reshape(u.shape[:1] + space.shape)
+    hid_dims = losses.fitted_action_dims(space, c.hid_inert_actions)  # None: every dim
 
     eval_key = jax.random.key(10_007) if eval_key is None else eval_key
     eval_states = jax.vmap(env.reset)(jax.random.split(eval_key, c.eval_episodes))
@@ -448,7 +450,7 @@ def make_train(env: GoalEnv, config: PPOConfig, eval_key: Optional[jax.Array] = 
         return runner.replace(policy=policy, policy_opt=policy_opt, critic=critic, critic_opt=critic_opt), aux
 
     def hid_loss_fn(params, x, u, valid):
-        return losses.hid_mse(mean_net.apply(params, x), u, valid)
+        return losses.hid_mse(mean_net.apply(params, x), u, valid, hid_dims)
 
     def hid_step(runner: Runner, key):
         active = jnp.arange(num_slots) < (runner.schedule.k if pchid else num_slots)

@@ -15,6 +15,7 @@ from hid_jax.continuous import (ContinuousConfig, make_train, normalize, normali
 from hid_jax.losses import actor_loss, critic_loss, critic_targets
 from hid_jax.rollout import collect_episodes, first_success_step
 from tests.compile_apart_check import assert_compiled_apart_equals_one_program
+from tests.inert_point import InertDimPointReach
 from tests.normaliser_reference import assert_normaliser_fits
 from tests.storing import StoringPointReach
 
@@ -142,6 +143,53 @@ def test_hid_mse_by_hand():
     target = jnp.array([[0.0, 0.0], [1.0, 0.5]])
     np.testing.assert_allclose(losses.hid_mse(pred, target), (1.25 + 1.0) / 2)
     np.testing.assert_allclose(losses.hid_mse(pred, target, jnp.array([False, True])), 1.0)
+    # dims: the squared error of the dims weighted 0 is left out (row 0: 1.0 of 1.25; row 1: 1.0 of 1.0)
+    np.testing.assert_allclose(losses.hid_squared_error(pred, target, jnp.array([0.0, 1.0])), [1.0, 0.0])
+    np.testing.assert_allclose(losses.hid_mse(pred, target, dims=jnp.array([1.0, 0.0])), (0.25 + 1.0) / 2)
+
+
+def test_fitted_action_dims_skip_only_what_the_env_marks_inert(point):
+    inert = InertDimPointReach().spec.action_space
+    assert losses.fitted_action_dims(inert, "fit") is None
+    np.testing.assert_array_equal(losses.fitted_action_dims(inert, "skip"), [1.0, 1.0, 0.0])
+    with pytest.raises(ValueError, match="marks no dim inert"):  # nothing to skip is an error, not a no-op
+        losses.fitted_action_dims(point.spec.action_space, "skip")
+    with pytest.raises(ValueError, match="hid_inert_actions must be one of"):
+        losses.fitted_action_dims(inert, "drop")
+    with pytest.raises(ValueError, match=r"Box.inert must be distinct indices in \[0, 3\)"):
+        envs.core.Box(-1.0, 1.0, (3,), inert=(3,))
+    with pytest.raises(ValueError, match="Box.inert"):
+        envs.core.Box(-1.0, 1.0, (3,), inert=(1, 1))
+
+
+def output_columns(params, action_dim: int, dim: int):
+    """The output layer's kernel column and bias entry of action ``dim`` (the only leaves ending in action_dim)."""
+    leaves = [x for x in jax.tree.leaves(params) if x.shape[-1] == action_dim]
+    assert len(leaves) == 2  # kernel and bias of the output layer (the hidden widths differ from action_dim)
+    return [np.asarray(x[..., dim]) for x in leaves]
+
+
+@pytest.mark.parametrize("method", [dict(rl="none", hid="pehid", k_max=2),
+                                    dict(HER, hid="pehid", k_max=2, combine="average", hid_weight=0.5)])
+def test_skipped_inert_dim_gets_no_hid_gradient(method):
+    """``hid_inert_actions="skip"``: the HID net's output for the dim the dynamics ignore is never
+    trained (its output-layer weights stay as initialised, the other dims' move); with "fit" it
+    trains too."""
+    env = InertDimPointReach()
+    small = {**BASE, "num_iterations": 2, "eval_every": 2, "updates_per_iteration": 3}
+    for inert_actions in ("skip", "fit"):
+        trainer = make_train(env, ContinuousConfig(**small, **method, test="interaction",
+                                                   hid_inert_actions=inert_actions))
+        start = trainer.init(jax.random.key(0))
+        end, metrics = jax.jit(trainer.chunk)(start)
+        assert float(jnp.sum(metrics["train"]["accepted_per_k"])) > 0  # HID trained on kept pairs
+        moved = [not np.array_equal(a, b) for a, b in zip(output_columns(start.hid_params, 3, 2),
+                                                          output_columns(end.hid_params, 3, 2))]
+        assert moved == ([False, False] if inert_actions == "skip" else [True, True]), inert_actions
+        assert all(not np.array_equal(a, b) for a, b in zip(output_columns(start.hid_params, 3, 0),
+                                                            output_columns(end.hid_params, 3, 0)))
+    with pytest.raises(ValueError, match="marks no dim inert"):
+        make_train(envs.make("PointReach"), ContinuousConfig(**small, **method, hid_inert_actions="skip"))
 
 
 def test_normalizer_matches_numpy():
@@ -348,6 +396,7 @@ def test_chunk_does_not_retrace(point):
     (dict(hid="pchid", hid_sampling="k"), "hid_sampling"), (dict(joint_update="both"), "joint_update"),
     (dict(her_prob=0.8, joint_update="alternate"), "joint_update"),
     (dict(hid="pehid", combine="average", joint_update="alternate"), "joint_update"),
+    (dict(hid="pehid", hid_inert_actions="drop"), "hid_inert_actions"), (dict(hid_inert_actions="skip"), "hid_inert_actions"),
 ])
 def test_bad_config_names_the_field(point, bad, field):
     with pytest.raises(ValueError, match=field):

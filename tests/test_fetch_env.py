@@ -63,7 +63,7 @@ def test_reach_spec_and_reset():
     env, _, _ = setup("FetchReach")
     s = env.spec
     assert s.observation_shape == (10,) and s.goal_shape == (3,) and s.episode_length == 50
-    assert s.action_space == Box(-1.0, 1.0, (4,))
+    assert s.action_space == Box(-1.0, 1.0, (4,), inert=(3,))  # block_gripper: a[3] moves nothing
     st = env.reset(jax.random.PRNGKey(0))
     g0 = env.initial_gripper_xpos
     assert np.all(np.abs(np.asarray(st.sim.goal) - g0) <= 0.15 + 1e-6)
@@ -181,6 +181,10 @@ def test_push_observation_is_goal_free():
     np.testing.assert_array_equal(np.asarray(obs["observation"]), np.asarray(st.obs["observation"]))
     np.testing.assert_array_equal(np.asarray(obs["achieved_goal"]), np.asarray(st.obs["achieved_goal"]))
     np.testing.assert_array_equal(np.asarray(obs["desired_goal"]), np.asarray(goal))
+    # the spec's inert a[3] (block_gripper) is what the dynamics ignore: any gripper command, the same step
+    assert env.spec.action_space.inert == (3,)
+    other = step(env.reset_to(jnp.array([0.05, -0.03]), jnp.array([1.3, 0.7, 0.42])), jnp.array([0.3, -0.2, 0.1, -1.0]))
+    chex.assert_trees_all_equal(other, st)
 
 
 def test_push_reset_sampling():
@@ -468,6 +472,7 @@ def test_box_pair_contacts_reject_bad_pairs():
 # ------------------------------------------------------------------ FetchPickAndPlace
 def test_pick_and_place_scripted_grasp_matches_reference():
     env, step, host = setup("FetchPickAndPlace")
+    assert env.spec.action_space == Box(-1.0, 1.0, (4,))  # the gripper is free: no inert dim
     f = fixture("FetchPickAndPlace")
     e = 0
     st = start(env, f, "scr", e)

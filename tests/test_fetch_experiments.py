@@ -48,6 +48,7 @@ def test_help_lists_every_option_and_the_backend_default(script, capsys):
     (["--seeds", "x"], "--seeds"),
     (["--hid-weight", "-1"], "--hid-weight"),
     (["--hid-sampling", "k"], "--hid-sampling"),
+    (["--hid-inert-actions", "drop"], "--hid-inert-actions"),
     (["--physics", "timestep=0.01"], "--physics"),   # not a solver lever
     (["--physics", "substeps=ten"], "--physics"),
     (["--physics", "ls_iterations=0"], "--physics"),
@@ -58,6 +59,12 @@ def test_bad_values_exit_2_naming_the_option(argv, word, capsys, tmp_path):
         fetch_slide.main(["--preset", "quick", "--out", str(tmp_path / "run"), *argv])
     assert e.value.code == 2
     assert word in capsys.readouterr().err
+
+
+def test_skipping_the_gripper_dim_is_refused_where_the_gripper_moves(capsys, tmp_path):
+    with pytest.raises(SystemExit) as e:
+        fetch_pick_and_place.main(["--preset", "quick", "--out", str(tmp_path / "run"), "--hid-inert-actions", "skip"])
+    assert e.value.code == 2 and "FetchPickAndPlace moves its gripper" in capsys.readouterr().err
     assert not (tmp_path / "run").exists()  # rejected before the run folder (and any compile)
 
 
@@ -127,6 +134,11 @@ def test_method_choices():
     assert fc.method_config(fc.TABLE1_METHODS["DDPG+HER"], filtered).effect_tolerance == 0.0  # no HID pairs
     with pytest.raises(ValueError, match="--effect-tolerance"):
         fc.FetchExperiment(effect_tolerance=-1.0).validate()
+    skip = fc.FetchExperiment(hid_inert_actions="skip")
+    assert fc.method_config(fc.TABLE1_METHODS["PEHID"], skip).hid_inert_actions == "skip"
+    assert fc.method_config(fc.TABLE1_METHODS["DDPG+HER"], skip).hid_inert_actions == "fit"  # no HID loss
+    assert fc.method_config(fc.REACH_METHODS["PCHID+PPO"], fetch_reach.ReachExperiment(hid_inert_actions="skip")) \
+        .hid_inert_actions == "skip"
     assert fc.FetchExperiment().iterations == 625  # 1.25M / (40 x 50): baselines' ~658 cycles of 38 episodes
     alone = fc.method_config(fc.TABLE1_METHODS["PEHID alone"], fc.FetchExperiment(k_max=5))
     assert (alone.rl, alone.k_max, alone.her_prob) == ("none", 5, 0.0)

@@ -115,10 +115,29 @@ def test_value_loss_gaussian_and_advantage_normalisation_by_hand():
     (dict(success_reward=float("nan")), "success_reward"), (dict(hidden=()), "hidden"), (dict(num_envs=True), "num_envs"),
     (dict(hid="pchid", hid_sampling="k"), "hid_sampling"),
     (dict(rl="none", hid="pchid", final_log_std=float("inf")), "final_log_std"),
+    (dict(hid="pchid", hid_inert_actions="drop"), "hid_inert_actions"), (dict(hid_inert_actions="skip"), "hid_inert_actions"),
 ])
 def test_bad_config_names_the_field(point, bad, field):
     with pytest.raises(ValueError, match=field):
         make_train(point, PPOConfig(**bad))
+
+
+def test_skipped_inert_dim_gets_no_hid_gradient():
+    """PCHID alone under PPO's trainer, ``hid_inert_actions="skip"``: the HID net's output for the dim
+    the dynamics ignore keeps its initial weights while the others train; "fit" trains it too."""
+    from tests.inert_point import InertDimPointReach
+    from tests.test_continuous import output_columns
+
+    env = InertDimPointReach()
+    for inert_actions in ("skip", "fit"):
+        trainer = make_train(env, PPOConfig(**{**BASE, "num_envs": 8}, rl="none", hid="pchid", k_max=2,
+                                            num_iterations=2, eval_every=2, hid_inert_actions=inert_actions))
+        start = trainer.init(jax.random.key(0))
+        end, _ = jax.jit(trainer.chunk)(start)
+        before, after = output_columns(start.hid_params, 3, 2), output_columns(end.hid_params, 3, 2)
+        assert [not np.array_equal(a, b) for a, b in zip(before, after)] == [inert_actions == "fit"] * 2
+        assert all(not np.array_equal(a, b) for a, b in zip(output_columns(start.hid_params, 3, 0),
+                                                            output_columns(end.hid_params, 3, 0)))
 
 
 def test_needs_a_box_action_space():
