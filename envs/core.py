@@ -34,6 +34,7 @@ shape or dtype raises ``TypeError`` at trace time, naming the expected shape.
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import Any, Dict, Mapping, Optional, Tuple, Union
 
 import jax
@@ -90,9 +91,7 @@ class Box:
     inert: Tuple[int, ...] = ()
 
     def __post_init__(self):
-        size = 1
-        for n in self.shape:
-            size *= n
+        size = math.prod(self.shape)
         if len(set(self.inert)) != len(self.inert) or any(not 0 <= i < size for i in self.inert):
             raise ValueError(f"Box.inert must be distinct indices in [0, {size}), got {self.inert!r}")
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import jax
 import jax.numpy as jnp
 import optax
@@ -43,9 +45,9 @@ HID_INERT_ACTIONS = ("fit", "skip")
 
 
 def fitted_action_dims(space, inert_actions: str):
-    """The ``dims`` weights (flat action dims) of the HID loss: None (every dim) for ``"fit"``; for ``"skip"``, 0 on the
-    dims ``space.inert`` names (the dynamics ignore them, so their label is the behaviour's noise,
-    which the HID net can only memorise), 1 elsewhere."""
+    """The HID loss's ``dims`` weights over the flat action: None (every dim) for ``"fit"``; for
+    ``"skip"``, 0 on the dims ``space.inert`` names (the dynamics ignore them, so their label is the
+    behaviour's noise, which the HID net can only memorise), 1 elsewhere."""
     if inert_actions not in HID_INERT_ACTIONS:
         raise ValueError(f"hid_inert_actions must be one of {HID_INERT_ACTIONS}, got {inert_actions!r}")
     if inert_actions == "fit":
@@ -53,10 +55,7 @@ def fitted_action_dims(space, inert_actions: str):
     if not space.inert:
         raise ValueError("hid_inert_actions='skip': this env's action space marks no dim inert (Box.inert is "
                          "empty), so nothing would be skipped; use 'fit'")
-    size = 1
-    for n in space.shape:
-        size *= n
-    return jnp.ones((size,), jnp.float32).at[jnp.asarray(space.inert)].set(0.0)  # over the flat action
+    return jnp.ones((math.prod(space.shape),), jnp.float32).at[jnp.asarray(space.inert)].set(0.0)  # over the flat action
 
 
 def intrinsic_reward(hid_logits, action, kind: str, scale: float):
