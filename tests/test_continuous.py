@@ -15,7 +15,7 @@ from hid_jax.continuous import (ContinuousConfig, make_train, normalize, normali
 from hid_jax.losses import actor_loss, critic_loss, critic_targets
 from hid_jax.rollout import collect_episodes, first_success_step
 from tests.compile_apart_check import assert_compiled_apart_equals_one_program
-from tests.inert_point import InertDimPointReach
+from tests.inert_point import InertDimPointReach, output_columns
 from tests.normaliser_reference import assert_normaliser_fits
 from tests.storing import StoringPointReach
 
@@ -160,13 +160,6 @@ def test_fitted_action_dims_skip_only_what_the_env_marks_inert(point):
         envs.core.Box(-1.0, 1.0, (3,), inert=(3,))
     with pytest.raises(ValueError, match="Box.inert"):
         envs.core.Box(-1.0, 1.0, (3,), inert=(1, 1))
-
-
-def output_columns(params, action_dim: int, dim: int):
-    """The output layer's kernel column and bias entry of action ``dim`` (the only leaves ending in action_dim)."""
-    leaves = [x for x in jax.tree.leaves(params) if x.shape[-1] == action_dim]
-    assert len(leaves) == 2  # kernel and bias of the output layer (the hidden widths differ from action_dim)
-    return [np.asarray(x[..., dim]) for x in leaves]
 
 
 @pytest.mark.parametrize("method", [dict(rl="none", hid="pehid", k_max=2),

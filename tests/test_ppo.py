@@ -125,8 +125,7 @@ def test_bad_config_names_the_field(point, bad, field):
 def test_skipped_inert_dim_gets_no_hid_gradient():
     """PCHID alone under PPO's trainer, ``hid_inert_actions="skip"``: the HID net's output for the dim
     the dynamics ignore keeps its initial weights while the others train; "fit" trains it too."""
-    from tests.inert_point import InertDimPointReach
-    from tests.test_continuous import output_columns
+    from tests.inert_point import InertDimPointReach, output_columns
 
     env = InertDimPointReach()
     for inert_actions in ("skip", "fit"):
