@@ -446,7 +446,7 @@ def main(task: str, experiment: str, methods: Mapping[str, Method], figure_keys:
             super().validate()
             from envs.fetch.model import TASKS
 
-            if self.hid_inert_actions == "skip" and not TASKS[task].block_gripper:
+            if self.hid_inert_actions == "skip" and not TASKS[task].inert_action_dims:
                 raise ValueError(f"--hid-inert-actions skip: {task} moves its gripper (no block_gripper), so no "
                                  f"action dim is inert; use 'fit'")
             variants = with_variants(self.methods, methods)

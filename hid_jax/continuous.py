@@ -341,14 +341,17 @@ def make_train(env: GoalEnv, config: ContinuousConfig, eval_key: Optional[jax.Ar
         explore = jax.random.uniform(k_coin, u.shape[:1]) < c.random_eps
         return from_unit(jnp.where(explore[:, None], random_u, noisy))
 
+    def hid_unit_action(bundle, obs):
+        """The unit-box action of the net HID trains (the actor when joint, else the HID net)."""
+        actor, hid_params, obs_norm, goal_norm = bundle
+        return actor_net.apply(actor if c.shared_network else hid_params, features(obs_norm, goal_norm, obs))
+
     def hid_policy(bundle, obs, key):
         """The deterministic policy that HID trains (the actor when joint): the Interaction TEST's policy.
         Under averaged outputs it is the HID net alone: the TEST asks whether HID's own policy
         already reaches g' sooner (the acting policy also carries the DDPG actor)."""
         del key
-        actor, hid_params, obs_norm, goal_norm = bundle
-        x = features(obs_norm, goal_norm, obs)
-        return from_unit(actor_net.apply(actor if c.shared_network else hid_params, x))
+        return from_unit(hid_unit_action(bundle, obs))
 
     def bundle_of(runner: Runner):
         return (runner.actor, runner.hid_params, runner.obs_norm, runner.goal_norm)
@@ -404,12 +407,8 @@ def make_train(env: GoalEnv, config: ContinuousConfig, eval_key: Optional[jax.Ar
     def fresh_error(bundle):
         """Per pair: the HID net's squared error on pairs no gradient step has seen yet (the HID loss's
         own terms), with this iteration's normalisers, as the updates will see them."""
-        actor, hid_params, obs_norm, goal_norm = bundle
-
-        def error(obs, action):
-            u = actor_net.apply(actor if c.shared_network else hid_params, features(obs_norm, goal_norm, obs))
-            return losses.hid_squared_error(u, to_unit(rows(action)), hid_dims)
-        return error
+        return lambda obs, action: losses.hid_squared_error(hid_unit_action(bundle, obs), to_unit(rows(action)),
+                                                            hid_dims)
 
     def relabel_and_test(runner: Runner, episodes, key):
         bundle = bundle_of(runner)

@@ -122,6 +122,11 @@ class Candidates:
     achieved: Optional[jax.Array] = None  # (N, G) m(s_t)
     observation: Optional[jax.Array] = None  # (N, ...) s_t's stored observation (env.stores_observations)
 
+    @property
+    def usable(self) -> jax.Array:
+        """(N,) bool: the pairs a TEST judges and the buffer may keep (valid, and g' not already achieved at s_t)."""
+        return self.valid & ~self.trivial
+
 
 def make_candidates(env: GoalEnv, episodes: Episodes, k_max: int, k_active: jax.Array) -> Candidates:
     """Every k-step pair for k = 1..k_max; ``valid`` also requires ``k <= k_active``."""
@@ -221,7 +226,7 @@ def interaction_test(env: GoalEnv, greedy: Policy, params: Any, key: jax.Array, 
     one_step = ~by_k(cands.trivial)[:, :1]  # (rows, 1)
     if k_max == 1:
         return one_step.reshape(n)
-    need = by_k(cands.valid & ~cands.trivial)[:, 1:].T  # (K-1, rows)
+    need = by_k(cands.usable)[:, 1:].T  # (K-1, rows)
     k_pick, k_roll = jax.random.split(key)
     if budget == rows:
         pick = jnp.broadcast_to(jnp.arange(rows), need.shape)
@@ -239,7 +244,7 @@ def interaction_test(env: GoalEnv, greedy: Policy, params: Any, key: jax.Array, 
 def untested_pairs(cands: Candidates, k_max: int, fraction: float) -> jax.Array:
     """How many pairs that could pass the Interaction TEST it left untested (over its budget)."""
     rows = cands.k.shape[0] // k_max
-    need = (cands.valid & ~cands.trivial).reshape(rows, k_max)[:, 1:]
+    need = cands.usable.reshape(rows, k_max)[:, 1:]
     return jnp.sum(jnp.maximum(jnp.sum(need, axis=0) - _test_budget(rows, fraction), 0)).astype(jnp.float32)
 
 
@@ -265,7 +270,7 @@ def action_effect_test(env: GoalEnv, key: jax.Array, cands: Candidates, episodes
         raise ValueError(f"action_effect_test: tolerance must be > 0, got {tolerance!r}")
     if jnp.issubdtype(episodes.action.dtype, jnp.integer):
         raise ValueError("action_effect_test: needs continuous actions (zero = no command), got integer actions")
-    usable = cands.valid & ~cands.trivial if among is None else among
+    usable = cands.usable if among is None else among
     budget = min(n, _test_budget(e * t_len, fraction) * k_max)
     if budget == n:
         pick = jnp.arange(n)
@@ -451,7 +456,7 @@ def store_accepted(env: GoalEnv, buffer: replay.ItemBuffer, cands: Candidates, p
     :func:`pooled_test_quality`).  ``tested_fraction``: the
     Interaction TEST's ``fraction``, to report the pairs it left untested (``test_untested``).
     """
-    usable = cands.valid & ~cands.trivial
+    usable = cands.usable
     accepted = usable & passed
     metrics = {}
     if hasattr(env, "steps_to"):
@@ -505,13 +510,13 @@ def relabel_test_store(env: GoalEnv, buffer: replay.ItemBuffer, episodes: Episod
     extra = {}  # the effect filter's and the fresh pairs' figures
     if effect_tolerance > 0:
         # a key of its own, folded in so that the TEST's draws stay those of a run without it
-        among = cands.valid & ~cands.trivial & passed
+        among = cands.usable & passed
         effect = action_effect_test(env, jax.random.fold_in(key, 1), cands, episodes, k_max, effect_tolerance,
                                     test_fraction, among=among)
         extra["effect_rejected"] = jnp.sum(among & ~effect).astype(jnp.float32)
         passed = effect
     if fresh_error is not None:
-        accepted = cands.valid & ~cands.trivial & passed  # what store_accepted keeps
+        accepted = cands.usable & passed  # what store_accepted keeps
         error = fresh_error(candidate_obs(env, cands), cands.action)
         extra["hid_fresh_error"] = jnp.sum(jnp.where(accepted, error, 0.0))
         extra["hid_fresh_pairs"] = jnp.sum(accepted).astype(jnp.float32)

@@ -186,7 +186,7 @@ class FetchEnv(GoalEnv):
             name=task.name,
             observation_shape=(25 if task.has_object else 10,),
             goal_shape=(3,),
-            action_space=Box(-1.0, 1.0, (4,), inert=(3,) if task.block_gripper else ()),
+            action_space=Box(-1.0, 1.0, (4,), inert=task.inert_action_dims),
             episode_length=fm.EPISODE_LENGTH,
         )
 

@@ -75,6 +75,11 @@ class TaskConstants:
     target_range: float
     initial_qpos: Mapping[str, Tuple[float, ...]]
 
+    @property
+    def inert_action_dims(self) -> Tuple[int, ...]:
+        """The action dims the dynamics ignore (``Box.inert``): the gripper's a[3] under block_gripper."""
+        return (3,) if self.block_gripper else ()
+
 
 _BASE = {"robot0:slide1": (0.48,), "robot0:slide2": (0.0,)}
 TASKS: Dict[str, TaskConstants] = {
