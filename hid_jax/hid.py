@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Any, Callable, ClassVar, Dict, Optional, Tuple, Union
+from typing import Any, Callable, ClassVar, Dict, List, Optional, Tuple, Union
 
 import jax
 import jax.numpy as jnp
@@ -439,6 +439,23 @@ def pooled_ratios(sums: Dict[str, Any], table: Dict[str, Tuple[str, str]] = POOL
     return out
 
 
+# The pooled ratios whose two sums carry a last axis of one entry per k (1..k_max).
+PER_K_RATIOS = {"hid_loss_fresh": POOLED_RATIOS["hid_loss_fresh"]}
+
+
+def pooled_ratios_per_k(sums: Dict[str, Any], table: Dict[str, Tuple[str, str]] = PER_K_RATIOS
+                        ) -> Dict[str, List[Optional[float]]]:
+    """Each ratio of ``table`` per k: its two sums, whose last axis is k, summed over every other
+    axis (batches, seeds) before dividing; None for a k with no pair."""
+    out: Dict[str, List[Optional[float]]] = {}
+    for name, (num, den) in table.items():
+        if num in sums and den in sums:
+            n, d = np.asarray(sums[num], np.float64), np.asarray(sums[den], np.float64)
+            n, d = n.reshape(-1, n.shape[-1]).sum(axis=0), d.reshape(-1, d.shape[-1]).sum(axis=0)
+            out[name] = [float(a / b) if b > 0 else None for a, b in zip(n, d)]
+    return out
+
+
 def pooled_test_quality(counts: Dict[str, Any]) -> Dict[str, Optional[float]]:
     """Accuracy and recall from :func:`test_quality`'s counts summed over every batch given
     (any array shape); None where no pair was judged (or none was truly k-step)."""
@@ -486,11 +503,14 @@ def relabel_test_store(env: GoalEnv, buffer: replay.ItemBuffer, episodes: Episod
     ``effect_tolerance`` > 0 also requires :func:`action_effect_test` (continuous actions; the
     pairs it removes from those the TEST passed are reported as ``effect_rejected``).
     ``fresh_error(obs, action)``: the HID net's per-row loss on candidate observations (s_t relabelled
-    to g') and their actions; its sum over the accepted pairs, before any gradient step has seen
-    them, is reported as ``hid_fresh_error`` beside their count ``hid_fresh_pairs`` (pooled:
-    ``hid_loss_fresh``, :func:`pooled_ratios`).  Next to the training HID loss, drawn from pairs
-    trained on before, it shows whether the net generalises to new pairs or memorises its buffer
-    (a training loss far below it; the fresh pairs come from the current behaviour only).
+    to g') and their actions; its sum over the accepted pairs of each k (a ``(k_max,)`` vector),
+    before any gradient step has seen them, is reported as ``hid_fresh_error`` beside their counts
+    ``hid_fresh_pairs`` (pooled: ``hid_loss_fresh`` over all k, :func:`pooled_ratios`, and per k,
+    :func:`pooled_ratios_per_k`).  Next to the training HID loss, drawn from pairs trained on
+    before, it shows whether the net generalises to new pairs or memorises its buffer (a training
+    loss far below it; the fresh pairs come from the current behaviour only).  Per k, because the
+    Interaction TEST keeps a k >= 2 pair only where the policy it rolls fails, so under joint
+    training those fresh pairs are chosen as ones the net gets wrong; k = 1 pairs are not chosen so.
     """
     cands = make_candidates(env, episodes, k_max, k_active)
     if test == "interaction":
@@ -518,8 +538,9 @@ def relabel_test_store(env: GoalEnv, buffer: replay.ItemBuffer, episodes: Episod
     if fresh_error is not None:
         accepted = cands.usable & passed  # what store_accepted keeps
         error = fresh_error(candidate_obs(env, cands), cands.action)
-        extra["hid_fresh_error"] = jnp.sum(jnp.where(accepted, error, 0.0))
-        extra["hid_fresh_pairs"] = jnp.sum(accepted).astype(jnp.float32)
+        per_k = accepted[:, None] & (cands.k[:, None] == jnp.arange(1, k_max + 1)[None])  # (pairs, k_max)
+        extra["hid_fresh_error"] = jnp.sum(jnp.where(per_k, error[:, None], 0.0), axis=0)
+        extra["hid_fresh_pairs"] = jnp.sum(per_k, axis=0).astype(jnp.float32)
     buffer, metrics = store_accepted(env, buffer, cands, passed, k_max, slot_per_k,
                                      tested_fraction=test_fraction if test == "interaction" else None)
     return buffer, {**metrics, **extra}

@@ -42,7 +42,7 @@ import jax
 import numpy as np
 
 from hid_jax import checkpoint, parallel
-from hid_jax.hid import pooled_ratios
+from hid_jax.hid import pooled_ratios, pooled_ratios_per_k
 
 
 class RunDirExists(SystemExit):
@@ -346,7 +346,8 @@ class MetricsLog:
     success (mean, std, per seed), the mean of every training metric of the chunk
     (``train_<name>``, e.g. ``train_return_mean`` / ``k_mean`` for the last K; the TEST's
     ``train_test_accuracy`` / ``train_test_recall`` and the fresh pairs' ``train_hid_loss_fresh``
-    are pooled from the chunk's sums instead, None where there was nothing: ``hid.pooled_ratios``) and wall_s
+    are pooled from the chunk's sums instead, None where there was nothing: ``hid.pooled_ratios``;
+    the latter per k too, as the list ``train_hid_loss_fresh_per_k``) and wall_s
     (training time of this method, carried over a resume), and the seed mean of any other
     ``eval_<name>`` figure of the chunk.  Thread-safe: several methods
     may share one run folder.  ``tensorboard=True`` also writes scalars to RUN_DIR/tb/METHOD.
@@ -395,6 +396,8 @@ class MetricsLog:
                 rec["train_" + name] = float(v.mean())
         for name, value in pooled_ratios(train).items():  # over the chunk's iterations and seeds
             rec["train_" + name] = value
+        for name, values in pooled_ratios_per_k(train).items():
+            rec["train_" + name + "_per_k"] = values
         for name, v in further_evaluation_metrics(m).items():
             rec[name] = float(np.mean(v))
         rec["wall_s"] = round(self.wall_s, 3)

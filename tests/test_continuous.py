@@ -348,21 +348,29 @@ def test_fresh_hid_error_is_the_hid_nets_error_on_the_pairs_just_kept(point, com
     r, episodes, _ = st["collect"](start, jax.random.key(1))
     r, m = st["relabel_test_store"](r, episodes, jax.random.key(2))
     n = int(r.hid_buffer.size[0])  # the buffer was empty: it holds exactly this iteration's pairs
-    assert n > 0 and float(m["hid_fresh_pairs"]) == n == float(np.sum(m["accepted_per_k"]))
+    np.testing.assert_array_equal(np.asarray(m["hid_fresh_pairs"]), np.asarray(m["accepted_per_k"]))
+    assert n > 0 and float(np.sum(m["hid_fresh_pairs"])) == n
     items = jax.tree.map(lambda x: x[0, :n], r.hid_buffer.data)
     obs = hidlib.item_obs(point, items)
     x = jnp.concatenate([normalize(r.obs_norm, obs["observation"], config.norm_clip, config.norm_eps),
                          normalize(r.goal_norm, obs["desired_goal"], config.norm_clip, config.norm_eps)], axis=-1)
     net = r.actor if combine == "joint" else r.hid_params
     u = Actor(2, tuple(config.hidden)).apply(net, x)
-    expected = float(np.sum((np.asarray(u) - np.asarray(items["action"])) ** 2))  # the box is [-1, 1]^2
-    np.testing.assert_allclose(float(m["hid_fresh_error"]), expected, rtol=1e-4)
+    error = np.sum((np.asarray(u) - np.asarray(items["action"])) ** 2, axis=-1)  # the box is [-1, 1]^2
+    k = np.asarray(items["k"])
+    assert set(k.tolist()) == {1, 2}  # both k kept: the split is tested
+    per_k = [error[k == j].sum() for j in (1, 2)]  # the buffer holds each kept pair once, with its k
+    np.testing.assert_allclose(np.asarray(m["hid_fresh_error"]), per_k, rtol=1e-4, atol=1e-6)
     _, chunk = jax.jit(trainer.chunk)(start)
     line = MetricsLog(tmp_path, "m", config.num_envs, config.num_envs * point.spec.episode_length).record(
         0, jax.tree.map(lambda v: v[None], chunk))
     train = chunk["train"]
     np.testing.assert_allclose(line["train_hid_loss_fresh"],
                                float(np.sum(train["hid_fresh_error"]) / np.sum(train["hid_fresh_pairs"])), rtol=1e-6)
+    per_k = line["train_hid_loss_fresh_per_k"]
+    sums, pairs = np.sum(train["hid_fresh_error"], axis=0), np.sum(train["hid_fresh_pairs"], axis=0)
+    assert len(per_k) == 2 and [v is None for v in per_k] == list(pairs == 0)
+    np.testing.assert_allclose([v for v in per_k if v is not None], (sums / pairs)[pairs > 0], rtol=1e-6)
 
 
 def test_chunk_does_not_retrace(point):

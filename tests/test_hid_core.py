@@ -275,19 +275,30 @@ def test_relabel_test_store_reports_the_hid_error_on_the_fresh_pairs():
                                                     k_max=2, slot_per_k=False, fresh_error=error)
     # a net that always says 0: the error is |a_t|^2, 1 + 0.25 + 0.16
     _, metrics = store(lambda obs, action: jnp.sum(action ** 2, axis=-1))
-    np.testing.assert_allclose(float(metrics["hid_fresh_error"]), 1.41, rtol=1e-6)
-    assert float(metrics["hid_fresh_pairs"]) == float(np.sum(metrics["accepted_per_k"])) == 3.0
+    # one entry per k: all three pairs are k = 1
+    np.testing.assert_allclose(np.asarray(metrics["hid_fresh_error"]), [1.41, 0.0], rtol=1e-6)
+    np.testing.assert_array_equal(np.asarray(metrics["hid_fresh_pairs"]), np.asarray(metrics["accepted_per_k"]))
+    assert float(np.sum(metrics["hid_fresh_pairs"])) == 3.0
     np.testing.assert_allclose(hidlib.pooled_ratios(metrics)["hid_loss_fresh"], 1.41 / 3, rtol=1e-6)
+    per_k = hidlib.pooled_ratios_per_k(metrics)["hid_loss_fresh"]
+    assert per_k[1] is None and np.isclose(per_k[0], 1.41 / 3, rtol=1e-6)
     # the observation is s_t with g' as its goal: g' - m(s_t) is a_t's own move, 0.2, 0.1 and 0.08
     _, metrics = store(lambda obs, action: jnp.sum((obs["desired_goal"] - obs["achieved_goal"]) ** 2, axis=-1))
-    np.testing.assert_allclose(float(metrics["hid_fresh_error"]), 0.04 + 0.01 + 0.0064, rtol=1e-5)
+    np.testing.assert_allclose(np.asarray(metrics["hid_fresh_error"]), [0.04 + 0.01 + 0.0064, 0.0], rtol=1e-5)
     _, plain = store(None)
     assert "hid_fresh_error" not in plain and "hid_loss_fresh" not in hidlib.pooled_ratios(plain)
-    # pooled over batches: sums first; a batch with no fresh pair has no ratio
-    none = {"hid_fresh_error": jnp.zeros(()), "hid_fresh_pairs": jnp.zeros(())}
+    assert hidlib.pooled_ratios_per_k(plain) == {}
+    # pooled over batches: sums first, per k and over all k; a batch with no fresh pair has no ratio
+    none = {"hid_fresh_error": jnp.zeros(2), "hid_fresh_pairs": jnp.zeros(2)}
     assert hidlib.pooled_ratios(none) == {"hid_loss_fresh": None}
-    both = jax.tree.map(lambda a, b: jnp.stack([a, b]), {k: metrics[k] for k in none}, none)
-    np.testing.assert_allclose(hidlib.pooled_ratios(both)["hid_loss_fresh"], 0.0564 / 3, rtol=1e-5)
+    assert hidlib.pooled_ratios_per_k(none) == {"hid_loss_fresh": [None, None]}
+    k2 = {"hid_fresh_error": jnp.array([0.0, 0.5]), "hid_fresh_pairs": jnp.array([0.0, 2.0])}
+    batches = jax.tree.map(lambda *a: jnp.stack(a), {k: metrics[k] for k in none}, none, k2)
+    np.testing.assert_allclose(hidlib.pooled_ratios(batches)["hid_loss_fresh"], (0.0564 + 0.5) / 5, rtol=1e-5)
+    np.testing.assert_allclose(hidlib.pooled_ratios_per_k(batches)["hid_loss_fresh"], [0.0564 / 3, 0.25], rtol=1e-5)
+    # a seed axis in front (the metrics log's (seeds, iterations, k)) pools the same way
+    seeded = jax.tree.map(lambda a: jnp.stack([a, a]), batches)
+    np.testing.assert_allclose(hidlib.pooled_ratios_per_k(seeded)["hid_loss_fresh"], [0.0564 / 3, 0.25], rtol=1e-5)
 
 
 def test_effect_tolerance_is_validated():
