@@ -350,7 +350,8 @@ class MetricsLog:
     the latter per k too, as the list ``train_hid_loss_fresh_per_k``) and wall_s
     (training time of this method, carried over a resume), and the seed mean of any other
     ``eval_<name>`` figure of the chunk.  Thread-safe: several methods
-    may share one run folder.  ``tensorboard=True`` also writes scalars to RUN_DIR/tb/METHOD.
+    may share one run folder.  ``tensorboard=True`` also writes scalars to RUN_DIR/tb/METHOD
+    (:func:`tensorboard_scalars`).
     Only the primary process writes (:func:`is_primary`); the others compute the same lines.
     """
 
@@ -363,11 +364,15 @@ class MetricsLog:
         self._tb, self._writes = None, is_primary()
         if tensorboard:
             try:
-                from tensorboardX import SummaryWriter
+                from tensorboardX.event_file_writer import EventsWriter
             except ImportError as err:
                 raise ValueError("--tensorboard needs the tensorboardX package (pip install tensorboardX)") from err
             if self._writes:
-                self._tb = SummaryWriter(str(self.run_dir / "tb" / safe_name(method)))
+                # tensorboardX's synchronous events file, not its SummaryWriter: that one queues events
+                # for a thread, and its flush() does not wait for the queue, so a chunk's scalars (the
+                # last chunk's, at exit) could be lost; this writes them before append returns.
+                (self.run_dir / "tb" / safe_name(method)).mkdir(parents=True, exist_ok=True)
+                self._tb = EventsWriter(str(self.run_dir / "tb" / safe_name(method) / "events"))
 
     @property
     def wall_s(self) -> float:
@@ -417,9 +422,10 @@ class MetricsLog:
                     f.write(",".join(CSV_COLUMNS) + "\n")
                 f.write(_csv_row(rec) + "\n")
         if self._tb is not None:
-            for name, v in rec.items():
-                if isinstance(v, float) and name != "wall_s":
-                    self._tb.add_scalar(name, v, rec["episodes"])
+            from tensorboardX.proto.event_pb2 import Event
+            from tensorboardX.summary import scalar
+            for name, v in tensorboard_scalars(rec).items():
+                self._tb.write_event(Event(wall_time=time.time(), step=rec["episodes"], summary=scalar(name, v)))
             self._tb.flush()
         return rec
 
@@ -452,6 +458,20 @@ def read_metrics(run_dir) -> List[Dict[str, Any]]:
             out.append(json.loads(line))
         except ValueError:
             continue
+    return out
+
+
+def tensorboard_scalars(rec: Mapping[str, Any]) -> Dict[str, float]:
+    """A metrics line's figures as TensorBoard scalars: each float (not wall_s) as it is, and each
+    entry of a per-k or per-seed list under its own tag (``train_hid_loss_fresh_per_k/k1``,
+    ``eval_success_per_seed/seed0``), so one curve per k or seed; None (nothing measured) is left out."""
+    out: Dict[str, float] = {}
+    for name, v in rec.items():
+        if isinstance(v, float) and name != "wall_s":
+            out[name] = v
+        elif isinstance(v, list) and name.endswith(("_per_k", "_per_seed")):
+            tag, first = ("k", 1) if name.endswith("_per_k") else ("seed", 0)
+            out.update({f"{name}/{tag}{i}": float(x) for i, x in enumerate(v, first) if x is not None})
     return out
 
 

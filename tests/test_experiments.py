@@ -261,3 +261,41 @@ def test_test_quality_pools_counts_where_a_batch_judged_nothing(tmp_path):
     assert rec["train_test_accuracy"] == 6 / 7 and rec["train_test_recall"] == 4 / 5
     empty = {**train, "test_considered": np.zeros((2, 3)), "test_correct": np.zeros((2, 3))}
     assert log.record(0, {"eval_success": np.zeros(2), "train": empty})["train_test_accuracy"] is None
+
+
+def read_tensorboard_scalars(folder) -> dict:
+    """Every scalar of the event files under ``folder`` as {tag: [(step, value)]}, read from the
+    TFRecord framing (8-byte length, 4-byte CRC, the Event proto, 4-byte CRC) with tensorboardX's
+    own proto: an independent reading of what the writer wrote."""
+    import struct
+
+    from tensorboardX.proto import event_pb2
+    scalars = {}
+    for path in sorted(folder.rglob("events.out.tfevents.*")):
+        data, at = path.read_bytes(), 0
+        while at < len(data):
+            (length,) = struct.unpack("<Q", data[at:at + 8])
+            event = event_pb2.Event.FromString(data[at + 12:at + 12 + length])
+            at += 12 + length + 4
+            for v in event.summary.value:
+                scalars.setdefault(v.tag, []).append((event.step, v.simple_value))
+    return scalars
+
+
+def test_tensorboard_gets_one_scalar_per_k_and_per_seed(tmp_path):
+    from hid_jax import runs
+    # two seeds, three iterations, k_max = 2; the fresh pairs of k = 2 are none: no k2 curve
+    train = {"episode_return": np.ones((2, 3)), "hid_fresh_error": np.tile([0.5, 0.0], (2, 3, 1)),
+             "hid_fresh_pairs": np.tile([2.0, 0.0], (2, 3, 1))}
+    log = runs.MetricsLog(tmp_path, "a b", episodes_per_chunk=4, env_steps_per_chunk=24, tensorboard=True)
+    rec = log.append(0, {"eval_success": np.array([0.25, 0.75]), "train": train})
+    log.append(1, {"eval_success": np.array([0.5, 1.0]), "train": train})
+    assert rec["train_hid_loss_fresh_per_k"] == [0.25, None]
+    scalars = read_tensorboard_scalars(tmp_path / "tb")
+    assert scalars["eval_success_per_seed/seed0"] == [(4, 0.25), (8, 0.5)]
+    assert scalars["eval_success_per_seed/seed1"] == [(4, 0.75), (8, 1.0)]
+    assert scalars["eval_success_mean"] == [(4, 0.5), (8, 0.75)]
+    assert scalars["train_hid_loss_fresh_per_k/k1"] == [(4, 0.25), (8, 0.25)]
+    assert scalars["train_hid_loss_fresh"] == [(4, 0.25), (8, 0.25)]
+    assert "train_hid_loss_fresh_per_k/k2" not in scalars and "wall_s" not in scalars
+    assert set(scalars) == set(runs.tensorboard_scalars(rec))
