@@ -372,7 +372,10 @@ class MetricsLog:
                 # for a thread, and its flush() does not wait for the queue, so a chunk's scalars (the
                 # last chunk's, at exit) could be lost; this writes them before append returns.
                 (self.run_dir / "tb" / safe_name(method)).mkdir(parents=True, exist_ok=True)
-                self._tb = EventsWriter(str(self.run_dir / "tb" / safe_name(method) / "events"))
+                # the name's own stamp is in whole seconds: a resume within the same second would
+                # overwrite the file; the nanoseconds keep each file apart and in order
+                self._tb = EventsWriter(str(self.run_dir / "tb" / safe_name(method) / "events"),
+                                        filename_suffix=f".{time.time_ns()}")
 
     @property
     def wall_s(self) -> float:
@@ -432,7 +435,8 @@ class MetricsLog:
     def truncate(self, chunks_done: int) -> None:
         """Before resuming at ``chunks_done``: drop this method's lines past it (no duplicates after
         the resumed chunks are logged again) and carry its wall time on; the kept chunks' wall_s
-        go to ``restored_wall_s`` (NaN for a chunk without a line)."""
+        go to ``restored_wall_s`` (NaN for a chunk without a line).  With TensorBoard, marks the
+        same cut in its events (a purge at the first step past ``chunks_done``)."""
         with _log_lock:
             lines = read_metrics(self.run_dir)
             keep = [r for r in lines if r.get("method") != self.method or r.get("chunk", 0) <= chunks_done]
@@ -445,6 +449,13 @@ class MetricsLog:
                 write_text(self.run_dir / METRICS_JSONL, "".join(json.dumps(r) + "\n" for r in keep))
                 write_text(self.run_dir / METRICS_CSV,
                            ",".join(CSV_COLUMNS) + "\n" + "".join(_csv_row(r) + "\n" for r in keep))
+            if self._tb is not None:
+                # TensorBoard's purge: on a session START at step s it drops the earlier files' events at
+                # steps >= s, so the chunks logged past the checkpoint do not show twice after the resume.
+                from tensorboardX.proto.event_pb2 import Event, SessionLog
+                self._tb.write_event(Event(wall_time=time.time(), step=chunks_done * self.episodes_per_chunk + 1,
+                                           session_log=SessionLog(status=SessionLog.START)))
+                self._tb.flush()
 
 
 def read_metrics(run_dir) -> List[Dict[str, Any]]:

@@ -264,9 +264,10 @@ def test_test_quality_pools_counts_where_a_batch_judged_nothing(tmp_path):
 
 
 def read_tensorboard_scalars(folder) -> dict:
-    """Every scalar of the event files under ``folder`` as {tag: [(step, value)]}, read from the
-    TFRecord framing (8-byte length, 4-byte CRC, the Event proto, 4-byte CRC) with tensorboardX's
-    own proto: an independent reading of what the writer wrote."""
+    """Every scalar of the event files under ``folder`` as {tag: [(step, value)]}, and the steps of
+    session starts (TensorBoard's purge marks) under "START", read from the TFRecord framing
+    (8-byte length, 4-byte CRC, the Event proto, 4-byte CRC) with tensorboardX's own proto: an
+    independent reading of what the writer wrote."""
     import struct
 
     from tensorboardX.proto import event_pb2
@@ -279,6 +280,8 @@ def read_tensorboard_scalars(folder) -> dict:
             at += 12 + length + 4
             for v in event.summary.value:
                 scalars.setdefault(v.tag, []).append((event.step, v.simple_value))
+            if event.HasField("session_log") and event.session_log.status == event_pb2.SessionLog.START:
+                scalars.setdefault("START", []).append(event.step)
     return scalars
 
 
@@ -299,3 +302,10 @@ def test_tensorboard_gets_one_scalar_per_k_and_per_seed(tmp_path):
     assert scalars["train_hid_loss_fresh"] == [(4, 0.25), (8, 0.25)]
     assert "train_hid_loss_fresh_per_k/k2" not in scalars and "wall_s" not in scalars
     assert set(scalars) == set(runs.tensorboard_scalars(rec))
+    # a resume after chunk 1: a purge mark at the first step past it, before chunk 2 is logged again
+    resumed = runs.MetricsLog(tmp_path, "a b", episodes_per_chunk=4, env_steps_per_chunk=24, tensorboard=True)
+    resumed.truncate(1)
+    resumed.append(1, {"eval_success": np.array([0.0, 0.5]), "train": train})
+    scalars = read_tensorboard_scalars(tmp_path / "tb")
+    assert scalars["START"] == [5]
+    assert scalars["eval_success_per_seed/seed0"] == [(4, 0.25), (8, 0.5), (8, 0.0)]
