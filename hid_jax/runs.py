@@ -42,7 +42,7 @@ import jax
 import numpy as np
 
 from hid_jax import checkpoint, parallel
-from hid_jax.hid import pooled_ratios, pooled_ratios_per_k
+from hid_jax.hid import PER_K_RATIOS, pooled_ratios, pooled_ratios_per_k
 
 
 class RunDirExists(SystemExit):
@@ -347,7 +347,8 @@ class MetricsLog:
     (``train_<name>``, e.g. ``train_return_mean`` / ``k_mean`` for the last K; the TEST's
     ``train_test_accuracy`` / ``train_test_recall`` and the fresh pairs' ``train_hid_loss_fresh``
     are pooled from the chunk's sums instead, None where there was nothing: ``hid.pooled_ratios``;
-    the latter per k too, as the list ``train_hid_loss_fresh_per_k``) and wall_s
+    the latter per k too, as the list ``train_hid_loss_fresh_per_k``, beside the count of pairs
+    behind each entry, ``train_hid_fresh_pairs_per_k``) and wall_s
     (training time of this method, carried over a resume), and the seed mean of any other
     ``eval_<name>`` figure of the chunk.  Thread-safe: several methods
     may share one run folder.  ``tensorboard=True`` also writes scalars to RUN_DIR/tb/METHOD
@@ -362,20 +363,26 @@ class MetricsLog:
         self._wall_offset, self._start = 0.0, time.time()
         self.restored_wall_s: List[float] = []  # wall_s of the chunks kept by truncate, in order
         self._tb, self._writes = None, is_primary()
+        self._tb_dir = self.run_dir / "tb" / safe_name(method) if tensorboard else None
         if tensorboard:
             try:
-                from tensorboardX.event_file_writer import EventsWriter
+                import tensorboardX.event_file_writer  # noqa: F401  (opened at the first write)
             except ImportError as err:
                 raise ValueError("--tensorboard needs the tensorboardX package (pip install tensorboardX)") from err
-            if self._writes:
-                # tensorboardX's synchronous events file, not its SummaryWriter: that one queues events
-                # for a thread, and its flush() does not wait for the queue, so a chunk's scalars (the
-                # last chunk's, at exit) could be lost; this writes them before append returns.
-                (self.run_dir / "tb" / safe_name(method)).mkdir(parents=True, exist_ok=True)
-                # the name's own stamp is in whole seconds: a resume within the same second would
-                # overwrite the file; the nanoseconds keep each file apart and in order
-                self._tb = EventsWriter(str(self.run_dir / "tb" / safe_name(method) / "events"),
-                                        filename_suffix=f".{time.time_ns()}")
+
+    def _events(self):
+        """This method's TensorBoard events file, opened at its first write (after a resume's
+        :meth:`truncate` has read the earlier ones)."""
+        if self._tb is None:
+            from tensorboardX.event_file_writer import EventsWriter
+            self._tb_dir.mkdir(parents=True, exist_ok=True)
+            # tensorboardX's synchronous events file, not its SummaryWriter: that one queues events
+            # for a thread, and its flush() does not wait for the queue, so a chunk's scalars (the
+            # last chunk's, at exit) could be lost; this writes them before append returns.  The
+            # name's own stamp is in whole seconds (a resume within the same second would overwrite
+            # the file): the nanoseconds keep each file apart and in order.
+            self._tb = EventsWriter(str(self._tb_dir / "events"), filename_suffix=f".{time.time_ns()}")
+        return self._tb
 
     @property
     def wall_s(self) -> float:
@@ -406,6 +413,9 @@ class MetricsLog:
             rec["train_" + name] = value
         for name, values in pooled_ratios_per_k(train).items():
             rec["train_" + name + "_per_k"] = values
+        for _, den in PER_K_RATIOS.values():  # how many pairs each per-k entry stands on
+            if den in train:
+                rec["train_" + den + "_per_k"] = train[den].reshape(-1, train[den].shape[-1]).sum(axis=0).tolist()
         for name, v in further_evaluation_metrics(m).items():
             rec[name] = float(np.mean(v))
         rec["wall_s"] = round(self.wall_s, 3)
@@ -424,19 +434,19 @@ class MetricsLog:
                 if new:
                     f.write(",".join(CSV_COLUMNS) + "\n")
                 f.write(_csv_row(rec) + "\n")
-        if self._tb is not None:
+        if self._tb_dir is not None:
             from tensorboardX.proto.event_pb2 import Event
             from tensorboardX.summary import scalar
             for name, v in tensorboard_scalars(rec).items():
-                self._tb.write_event(Event(wall_time=time.time(), step=rec["episodes"], summary=scalar(name, v)))
-            self._tb.flush()
+                self._events().write_event(Event(wall_time=time.time(), step=rec["episodes"], summary=scalar(name, v)))
+            self._events().flush()
         return rec
 
     def truncate(self, chunks_done: int) -> None:
         """Before resuming at ``chunks_done``: drop this method's lines past it (no duplicates after
         the resumed chunks are logged again) and carry its wall time on; the kept chunks' wall_s
-        go to ``restored_wall_s`` (NaN for a chunk without a line).  With TensorBoard, marks the
-        same cut in its events (a purge at the first step past ``chunks_done``)."""
+        go to ``restored_wall_s`` (NaN for a chunk without a line).  With TensorBoard, the same
+        cut in its events (:meth:`_rewrite_events`)."""
         with _log_lock:
             lines = read_metrics(self.run_dir)
             keep = [r for r in lines if r.get("method") != self.method or r.get("chunk", 0) <= chunks_done]
@@ -449,13 +459,50 @@ class MetricsLog:
                 write_text(self.run_dir / METRICS_JSONL, "".join(json.dumps(r) + "\n" for r in keep))
                 write_text(self.run_dir / METRICS_CSV,
                            ",".join(CSV_COLUMNS) + "\n" + "".join(_csv_row(r) + "\n" for r in keep))
-            if self._tb is not None:
-                # TensorBoard's purge: on a session START at step s it drops the earlier files' events at
-                # steps >= s, so the chunks logged past the checkpoint do not show twice after the resume.
-                from tensorboardX.proto.event_pb2 import Event, SessionLog
-                self._tb.write_event(Event(wall_time=time.time(), step=chunks_done * self.episodes_per_chunk + 1,
-                                           session_log=SessionLog(status=SessionLog.START)))
-                self._tb.flush()
+            if self._tb_dir is not None and self._writes:
+                self._rewrite_events(chunks_done * self.episodes_per_chunk)
+
+    def _rewrite_events(self, last_step: int) -> None:
+        """Resume the TensorBoard log at ``last_step``: the earlier files' events up to it (their
+        own wall times kept) go into a new file, and the earlier files are removed.  Exact under
+        every TensorBoard loader: a purge mark alone is honoured by the Python loader only, and a
+        tag left out of the re-logged chunks (a None) would keep its stale points elsewhere.  The
+        new file opens with a purge mark too, for a TensorBoard that is watching the run live."""
+        from tensorboardX.proto.event_pb2 import Event, SessionLog
+        old = sorted(self._tb_dir.glob("events.out.tfevents.*")) if self._tb_dir.is_dir() else []
+        kept = [e for e in read_events(old) if e.step <= last_step]
+        events = self._events()
+        events.write_event(Event(wall_time=time.time(), step=last_step + 1,
+                                 session_log=SessionLog(status=SessionLog.START)))
+        for event in kept:
+            events.write_event(event)
+        events.flush()
+        for path in old:  # only once the new file holds their events: a crash here loses nothing
+            path.unlink()
+
+
+def read_events(paths: Sequence[Path]) -> List[Any]:
+    """The scalar events of TensorBoard events files (in the order given, oldest first) as
+    TensorBoard shows them: a purge mark (session START at step s) drops the earlier events at
+    steps >= s, and of two events for one tag and step the first is kept; a torn last record
+    (a crash mid-write) ends its file."""
+    import struct
+
+    from tensorboardX.proto.event_pb2 import Event, SessionLog
+    out: Dict[tuple, Any] = {}
+    for path in paths:
+        data, at = Path(path).read_bytes(), 0
+        while at + 12 <= len(data):  # TFRecord: 8-byte length, 4-byte CRC, the record, 4-byte CRC
+            (length,) = struct.unpack("<Q", data[at:at + 8])
+            if at + 16 + length > len(data):
+                break
+            event = Event.FromString(data[at + 12:at + 12 + length])
+            at += 16 + length
+            if event.HasField("session_log") and event.session_log.status == SessionLog.START:
+                out = {key: e for key, e in out.items() if e.step < event.step}
+            elif event.HasField("summary"):
+                out.setdefault((event.step, tuple(v.tag for v in event.summary.value)), event)
+    return sorted(out.values(), key=lambda e: e.step)
 
 
 def read_metrics(run_dir) -> List[Dict[str, Any]]:

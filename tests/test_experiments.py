@@ -302,10 +302,48 @@ def test_tensorboard_gets_one_scalar_per_k_and_per_seed(tmp_path):
     assert scalars["train_hid_loss_fresh"] == [(4, 0.25), (8, 0.25)]
     assert "train_hid_loss_fresh_per_k/k2" not in scalars and "wall_s" not in scalars
     assert set(scalars) == set(runs.tensorboard_scalars(rec))
-    # a resume after chunk 1: a purge mark at the first step past it, before chunk 2 is logged again
+    assert rec["train_hid_fresh_pairs_per_k"] == [12.0, 0.0]  # 2 seeds x 3 iterations x 2 pairs
+    assert scalars["train_hid_fresh_pairs_per_k/k1"] == [(4, 12.0), (8, 12.0)]
+    old_file, = (tmp_path / "tb" / "a_b").iterdir()
+    first_wall = min(e.wall_time for e in runs.read_events([old_file]))
+    # a resume after chunk 1 whose chunk 2 has no fresh pair at all: chunk 2's stale points go, its
+    # k1 curve among them although nothing at step 8 replaces it, and chunk 1's keep their wall time
     resumed = runs.MetricsLog(tmp_path, "a b", episodes_per_chunk=4, env_steps_per_chunk=24, tensorboard=True)
     resumed.truncate(1)
-    resumed.append(1, {"eval_success": np.array([0.0, 0.5]), "train": train})
+    resumed.append(1, {"eval_success": np.array([0.0, 0.5]), "train": {**train, "hid_fresh_pairs": 0 * train["hid_fresh_pairs"]}})
+    new_file, = (tmp_path / "tb" / "a_b").iterdir()
+    assert new_file != old_file
     scalars = read_tensorboard_scalars(tmp_path / "tb")
-    assert scalars["START"] == [5]
-    assert scalars["eval_success_per_seed/seed0"] == [(4, 0.25), (8, 0.5), (8, 0.0)]
+    assert scalars["START"] == [5]  # for a TensorBoard watching live: purge what it had past chunk 1
+    assert scalars["eval_success_per_seed/seed0"] == [(4, 0.25), (8, 0.0)]
+    assert scalars["train_hid_loss_fresh_per_k/k1"] == [(4, 0.25)]
+    assert scalars["train_hid_fresh_pairs_per_k/k1"] == [(4, 12.0), (8, 0.0)]
+    assert min(e.wall_time for e in runs.read_events([new_file])) == first_wall
+
+
+def test_read_events_follows_purges_drops_duplicates_and_stops_at_a_torn_record(tmp_path):
+    """What a resume carries over: an older run's purge mark honoured, a crash between writing the new
+    file and removing the old one (every event twice) read once, a half-written last record ignored."""
+    from tensorboardX.event_file_writer import EventsWriter
+    from tensorboardX.proto.event_pb2 import Event, SessionLog
+    from tensorboardX.summary import scalar
+
+    from hid_jax import runs
+
+    def write(name, events):
+        w = EventsWriter(str(tmp_path / "events"), filename_suffix=name)
+        for e in events:
+            w.write_event(e)
+        w.close()
+
+    def point(step, v, tag="x"):
+        return Event(step=step, wall_time=float(step), summary=scalar(tag, v))
+
+    write(".1", [point(4, 1.0), point(8, 2.0), point(8, 5.0, "y")])
+    write(".2", [Event(step=5, session_log=SessionLog(status=SessionLog.START)), point(8, 3.0), point(12, 4.0)])
+    write(".3", [point(4, 1.0), point(8, 3.0)])  # the same points again
+    files = sorted(tmp_path.glob("events.out.tfevents.*"))
+    torn = files[-1].read_bytes()
+    files[-1].write_bytes(torn + torn[:30])  # a record cut short: its length and 18 of its bytes
+    got = [(e.step, v.tag, v.simple_value) for e in runs.read_events(files) for v in e.summary.value]
+    assert got == [(4, "x", 1.0), (8, "x", 3.0), (12, "x", 4.0)]
