@@ -370,6 +370,7 @@ def test_fresh_hid_error_is_the_hid_nets_error_on_the_pairs_just_kept(point, com
     per_k = line["train_hid_loss_fresh_per_k"]
     sums, pairs = np.sum(train["hid_fresh_error"], axis=0), np.sum(train["hid_fresh_pairs"], axis=0)
     assert len(per_k) == 2 and [v is None for v in per_k] == list(pairs == 0)
+    np.testing.assert_allclose(line["train_hid_fresh_pairs_per_k"], pairs)  # what each entry stands on
     np.testing.assert_allclose([v for v in per_k if v is not None], (sums / pairs)[pairs > 0], rtol=1e-6)
 
 
