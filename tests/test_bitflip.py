@@ -173,7 +173,6 @@ def test_vmap_equals_loop_of_single_calls():
 
 
 def test_no_retracing_across_calls():
-    chex.clear_trace_counter()
     env = envs.make("BitFlip", n_bits=9)
 
     @jax.jit

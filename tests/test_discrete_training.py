@@ -63,7 +63,6 @@ def test_seeds_are_independent_and_reproducible(bitflip5):
 
 def test_chunk_does_not_retrace(bitflip5):
     trainer = make_train(bitflip5, DiscreteConfig(**{**BASE, "num_iterations": 15}, hid="pchid", rl="none"))
-    chex.clear_trace_counter()  # counters are keyed by source text; other tests wrap look-alike chunks
     traced = chex.assert_max_traces(n=1)(trainer.chunk)
     chunk = jax.jit(jax.vmap(traced))
     runner = jax.jit(jax.vmap(trainer.init))(jax.random.split(jax.random.key(0), 2))

@@ -252,7 +252,7 @@ def test_deterministic_for_a_fixed_key():
         chex.assert_trees_all_equal(x, y)
 
 
-# Single-env jitted functions, traced at most once for the whole module.
+# Single-env jitted functions kept for the module, traced at most once in each test (tests/conftest.py).
 _ENV8 = envs.make("GridWorld", size=8)
 
 

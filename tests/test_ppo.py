@@ -192,7 +192,6 @@ def test_chunk_does_not_retrace(point):
     config = PPOConfig(**{**BASE, "num_envs": 4, "num_iterations": 6, "eval_every": 2, "epochs": 2},
                        her_prob=0.8, hid="pchid", k_max=2, combine="joint")
     trainer = make_train(point, config)
-    chex.clear_trace_counter()  # counters are keyed by source text; other tests wrap look-alike chunks
     traced = chex.assert_max_traces(n=1)(trainer.chunk)
     chunk = jax.jit(jax.vmap(traced))
     runner = jax.jit(jax.vmap(trainer.init))(jax.random.split(jax.random.key(0), 2))
