@@ -443,16 +443,20 @@ def pooled_ratios(sums: Dict[str, Any], table: Dict[str, Tuple[str, str]] = POOL
 PER_K_RATIOS = {"hid_loss_fresh": POOLED_RATIOS["hid_loss_fresh"]}
 
 
+def sum_per_k(values: Any) -> np.ndarray:
+    """A per-k sum (last axis k) summed over every other axis (batches, seeds), in float64."""
+    values = np.asarray(values, np.float64)
+    return values.reshape(-1, values.shape[-1]).sum(axis=0)
+
+
 def pooled_ratios_per_k(sums: Dict[str, Any], table: Dict[str, Tuple[str, str]] = PER_K_RATIOS
                         ) -> Dict[str, List[Optional[float]]]:
     """Each ratio of ``table`` per k: its two sums, whose last axis is k, summed over every other
-    axis (batches, seeds) before dividing; None for a k with no pair."""
+    axis (batches, seeds) before dividing (:func:`sum_per_k`); None for a k with no pair."""
     out: Dict[str, List[Optional[float]]] = {}
     for name, (num, den) in table.items():
         if num in sums and den in sums:
-            n, d = np.asarray(sums[num], np.float64), np.asarray(sums[den], np.float64)
-            n, d = n.reshape(-1, n.shape[-1]).sum(axis=0), d.reshape(-1, d.shape[-1]).sum(axis=0)
-            out[name] = [float(a / b) if b > 0 else None for a, b in zip(n, d)]
+            out[name] = [float(a / b) if b > 0 else None for a, b in zip(sum_per_k(sums[num]), sum_per_k(sums[den]))]
     return out
 
 

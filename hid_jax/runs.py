@@ -32,6 +32,7 @@ import dataclasses
 import json
 import os
 import shutil
+import struct
 import sys
 import threading
 import time
@@ -42,7 +43,7 @@ import jax
 import numpy as np
 
 from hid_jax import checkpoint, parallel
-from hid_jax.hid import PER_K_RATIOS, pooled_ratios, pooled_ratios_per_k
+from hid_jax.hid import PER_K_RATIOS, pooled_ratios, pooled_ratios_per_k, sum_per_k
 
 
 class RunDirExists(SystemExit):
@@ -415,7 +416,7 @@ class MetricsLog:
             rec["train_" + name + "_per_k"] = values
         for _, den in PER_K_RATIOS.values():  # how many pairs each per-k entry stands on
             if den in train:
-                rec["train_" + den + "_per_k"] = train[den].reshape(-1, train[den].shape[-1]).sum(axis=0).tolist()
+                rec["train_" + den + "_per_k"] = sum_per_k(train[den]).tolist()
         for name, v in further_evaluation_metrics(m).items():
             rec[name] = float(np.mean(v))
         rec["wall_s"] = round(self.wall_s, 3)
@@ -437,9 +438,10 @@ class MetricsLog:
         if self._tb_dir is not None:
             from tensorboardX.proto.event_pb2 import Event
             from tensorboardX.summary import scalar
+            events = self._events()
             for name, v in tensorboard_scalars(rec).items():
-                self._events().write_event(Event(wall_time=time.time(), step=rec["episodes"], summary=scalar(name, v)))
-            self._events().flush()
+                events.write_event(Event(wall_time=time.time(), step=rec["episodes"], summary=scalar(name, v)))
+            events.flush()
         return rec
 
     def truncate(self, chunks_done: int) -> None:
@@ -486,8 +488,6 @@ def read_events(paths: Sequence[Path]) -> List[Any]:
     TensorBoard shows them: a purge mark (session START at step s) drops the earlier events at
     steps >= s, and of two events for one tag and step the first is kept; a torn last record
     (a crash mid-write) ends its file."""
-    import struct
-
     from tensorboardX.proto.event_pb2 import Event, SessionLog
     out: Dict[tuple, Any] = {}
     for path in paths:
