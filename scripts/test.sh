@@ -5,4 +5,5 @@ cd "$(dirname "$0")/.."
 HID_JAX_EXTRAS=test bash scripts/setup.sh
 venv="${HID_JAX_VENV:-.venv}"
 export JAX_PLATFORMS="${JAX_PLATFORMS:-cpu}"
-exec "$venv/bin/python" -m pytest -n 2 -q tests "$@"
+# --durations: the 30 slowest tests in every log, so a suite growing toward CI's 90 minutes shows where
+exec "$venv/bin/python" -m pytest -n 2 -q --durations=30 tests "$@"
