@@ -264,12 +264,15 @@ JOBS
       # machine (it is given back 30 s after a call), continues each named run that has one.  The
       # checkpoint is written once the chunk in flight ends, so FETCH_GRACE (seconds from SIGTERM to
       # SIGKILL, default 20) must outlast a chunk: e.g. FETCH_LIMIT=450 FETCH_GRACE=130 for ~100 s chunks.
+      # FETCH_CHECKPOINT_EVERY (evaluations between checkpoints, default 1000: only the SIGTERM and final
+      # saves) set to 1 also saves after every chunk, so a run whose grace is too short keeps its last
+      # finished chunk (session 52 lost a FetchSlide run's four chunks to a 70 s grace and 94 s chunks).
       mkdir -p /tmp/fetch_race
       while IFS='|' read -r name opts; do
         [ -z "$name" ] && continue
         set -f  # no globbing of the options: a method variant such as PEHID[hid_weight=0.1] stays as written
         run_args=(--preset gpu --methods "${FETCH_METHODS:-PEHID}" --seeds "${FETCH_SEEDS:-1}" $opts
-                  --checkpoint-every 1000 --overwrite true --out "/tmp/fetch_race/$name")
+                  --checkpoint-every "${FETCH_CHECKPOINT_EVERY:-1000}" --overwrite true --out "/tmp/fetch_race/$name")
         set +f
         if [ -n "${FETCH_RESUME:-}" ]; then
           [ -d "/tmp/fetch_race/$name/checkpoints" ] || { echo "FETCH_RESUME: no checkpoint of $name here"; continue; }
