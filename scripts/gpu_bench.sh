@@ -203,10 +203,12 @@ JOBS
     fetch_condim)
       # The finger_condim=3 lever on top of FAST_PHYSICS (fewer constraint rows: Push 108 against 140;
       # scripted parity on the 2-core CPU, envs/fetch/README.md): its FetchPush env steps/s beside
-      # FAST_PHYSICS alone in the same call, at 16k and 65k envs, and Push parity on the GPU.
+      # FAST_PHYSICS alone in the same call, at 16k and 65k envs (and 131k, a process of its own so an
+      # out-of-memory stops only it), and Push parity on the GPU.
       par "${FETCH_CONDIM_LIMIT:-280}" <<'JOBS'
 push_fast||benchmarks.fetch_throughput --T 10 --runs FetchPush:16384:substeps=10,ls_iterations=4 FetchPush:65536:substeps=10,ls_iterations=4
 push_fast_fc3||benchmarks.fetch_throughput --T 10 --runs FetchPush:16384:substeps=10,ls_iterations=4,finger_condim=3 FetchPush:65536:substeps=10,ls_iterations=4,finger_condim=3
+push_fast_fc3_131k||benchmarks.fetch_throughput --T 10 --runs FetchPush:131072:substeps=10,ls_iterations=4,finger_condim=3
 parity_push_fast_fc3||benchmarks.fetch_parity --host --tasks FetchPush --config {'substeps':10,'ls_iterations':4,'finger_condim':3}
 JOBS
       python3 -m benchmarks.merge_results "$out/fetch_condim.json" /tmp/par/*.json ;;
