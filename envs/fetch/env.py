@@ -172,6 +172,9 @@ class FetchEnv(GoalEnv):
         else:
             self._fwd_position = lambda d: mjx.fwd_position(self.mx, d)
         self._stale_kin = not task.block_gripper
+        # the constraint solve of physics_step, (mjx.Model, mjx.Data) -> mjx.Data: one place to swap in
+        # an instrumented or batched solver (benchmarks/fetch_solver_probe.py records what it needs)
+        self._solve = mjx.solve
         assert m.neq == 1 and m.eq_type[0] == mujoco.mjtEq.mjEQ_WELD
         assert int(m.eq_obj2id[0]) == self.fetch.ids["gripper_body"] and m.body_mocapid[m.eq_obj1id[0]] == 0
         self._weld_body1 = int(m.eq_obj1id[0])
@@ -335,7 +338,7 @@ class FetchEnv(GoalEnv):
             d = self._weld_bias(d)
         d = mjx.fwd_actuation(m, d)
         d = mjx.fwd_acceleration(m, d)
-        d = mjx.solve(m, d)
+        d = self._solve(m, d)
         return mjx.euler(m, d)
 
     def _weld_bias(self, d: mjx.Data) -> mjx.Data:
