@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import argparse
 import ast
-import json
 import time
 from pathlib import Path
 from typing import Dict, List, Sequence
@@ -51,6 +50,7 @@ def recording_solve(records: List[np.ndarray]):
 
     def solve(m, d):
         full = mjx.solve(m, d)
+        # each from scratch, not restarted from the previous one: a restart is what is measured against
         partial = jnp.stack([mjx.solve(m.replace(opt=m.opt.replace(iterations=j)), d).qacc
                              for j in range(1, int(m.opt.iterations))])
         jax.debug.callback(lambda n: records.append(np.ravel(np.asarray(n))), fewest_iterations(partial, full.qacc))
@@ -121,7 +121,7 @@ def main(argv=None) -> dict:
           f"histogram (1..{result['iterations']}) {result['histogram']}; a batch pays "
           + ", ".join(f"{b}: {v['expected_iterations']}" for b, v in result["batch"].items()), flush=True)
     if args.out:
-        Path(args.out).write_text(json.dumps(result, indent=1))
+        runs.write_json(Path(args.out), result)
     return result
 
 

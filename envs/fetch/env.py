@@ -173,7 +173,8 @@ class FetchEnv(GoalEnv):
             self._fwd_position = lambda d: mjx.fwd_position(self.mx, d)
         self._stale_kin = not task.block_gripper
         # the constraint solve of physics_step, (mjx.Model, mjx.Data) -> mjx.Data: one place to swap in
-        # an instrumented or batched solver (benchmarks/fetch_solver_probe.py records what it needs)
+        # an instrumented or batched solver (benchmarks/fetch_solver_probe.py records what it needs);
+        # not reached by the all-off config, whose physics_step is plain mjx.step
         self._solve = mjx.solve
         assert m.neq == 1 and m.eq_type[0] == mujoco.mjtEq.mjEQ_WELD
         assert int(m.eq_obj2id[0]) == self.fetch.ids["gripper_body"] and m.body_mocapid[m.eq_obj1id[0]] == 0
