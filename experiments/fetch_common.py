@@ -43,7 +43,7 @@ from hid_jax.cli import field, parse_config
 EPISODE_LENGTH = 50  # every Fetch task (gymnasium-robotics' max_episode_steps)
 PAPER_STEPS = 1_250_000  # Table 1's budget: 13 epochs of Plappert et al. (2018)
 BATCHING_CHOICES = ("auto", "vmap", "sequential")
-PHYSICS_FIELDS = ("iterations", "ls_iterations", "substeps", "finger_condim")  # FetchConfig levers (--physics)
+PHYSICS_FIELDS = ("iterations", "ls_iterations", "substeps", "finger_condim", "solve_head")  # FetchConfig levers (--physics)
 
 
 # --------------------------------------------------------------------------- methods

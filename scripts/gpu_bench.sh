@@ -212,6 +212,19 @@ push_fast_fc3_131k||benchmarks.fetch_throughput --T 10 --runs FetchPush:131072:s
 parity_push_fast_fc3||benchmarks.fetch_parity --host --tasks FetchPush --config {'substeps':10,'ls_iterations':4,'finger_condim':3}
 JOBS
       python3 -m benchmarks.merge_results "$out/fetch_condim.json" /tmp/par/*.json ;;
+    fetch_compact)
+      # The compacted constraint solve (FetchConfig.solve_head, envs/fetch/solver.py: up to head Newton
+      # iterations for the whole batch, the envs MJX's rule has not stopped continue on a gathered
+      # sub-batch of solve_tail x batch) against MJX's own solve, both under FAST_PHYSICS +
+      # finger_condim=3, FetchPush at 65k envs (MJX's also at 16k), in one call.
+      par "${FETCH_COMPACT_LIMIT:-280}" <<'JOBS'
+push_fc3||benchmarks.fetch_throughput --T 10 --runs FetchPush:16384:substeps=10,ls_iterations=4,finger_condim=3 FetchPush:65536:substeps=10,ls_iterations=4,finger_condim=3
+push_fc3_head2_t250||benchmarks.fetch_throughput --T 10 --runs FetchPush:65536:substeps=10,ls_iterations=4,finger_condim=3,solve_head=2,solve_tail=0.25
+push_fc3_head3_t125||benchmarks.fetch_throughput --T 10 --runs FetchPush:65536:substeps=10,ls_iterations=4,finger_condim=3,solve_head=3,solve_tail=0.125
+push_fc3_head3_t062||benchmarks.fetch_throughput --T 10 --runs FetchPush:65536:substeps=10,ls_iterations=4,finger_condim=3,solve_head=3,solve_tail=0.0625
+push_fc3_head4_t062||benchmarks.fetch_throughput --T 10 --runs FetchPush:65536:substeps=10,ls_iterations=4,finger_condim=3,solve_head=4,solve_tail=0.0625
+JOBS
+      python3 -m benchmarks.merge_results "$out/fetch_compact.json" /tmp/par/*.json ;;
     fetch_levers)
       # The substep / line-search levers on the GPU: throughput at larger batches and each lever
       # alone, parity of substeps=10 + ls_iterations=4 for the four tasks (MJX beside the C twin on the

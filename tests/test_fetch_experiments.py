@@ -88,6 +88,10 @@ def test_physics_overrides_reach_the_env():
     assert fc.parse_physics("fast,finger_condim=3") == {"substeps": 10, "ls_iterations": 4, "finger_condim": 3}
     with pytest.raises(ValueError, match="finger_condim must be one of"):
         fc.parse_physics("finger_condim=2")
+    assert fc.parse_physics("fast,solve_head=3") == {"substeps": 10, "ls_iterations": 4, "solve_head": 3}
+    with pytest.raises(ValueError, match="solve_head must be 0"):
+        fc.parse_physics("solve_head=8")  # iterations 8: the head must leave some to the tail
+    assert fc.make_env("FetchPush", "vmap", "solve_head=3")._solve.batched_traces == 0  # the compacted solve
     pair_dims = lambda env: {n: int(env.mj_model.pair_dim[i]) for i, n in enumerate(
         mujoco.mj_id2name(env.mj_model, mujoco.mjtObj.mjOBJ_PAIR, i) for i in range(env.mj_model.npair))}
     default, condim3 = pair_dims(fc.make_env("FetchPush", "vmap", "")), pair_dims(fc.make_env("FetchPush", "vmap", "finger_condim=3"))

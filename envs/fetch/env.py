@@ -32,6 +32,7 @@ from envs.core import Box, EnvConfig, EnvSpec, GoalEnv, State
 from envs.fetch import contacts as fc
 from envs.fetch import kinematics as fk
 from envs.fetch import model as fm
+from envs.fetch import solver as fsolver
 
 
 FINGER_CONDIMS = (0, 3, 4)  # FetchConfig.finger_condim: 0 = MuJoCo's mix (4)
@@ -63,6 +64,13 @@ class FetchConfig(EnvConfig):
         following MuJoCo C's rules (``envs/fetch/contacts.py``): MJX's drops the contacts
         within a pair's margin and repeats points to fill its slots; False keeps MJX's own.
     physics_limit: |qvel| above this (or any non-finite value) counts as exploded physics.
+    solve_head: 0 runs MJX's constraint solve; k >= 1 runs it compacted under ``vmap``
+        (``envs/fetch/solver.py``): up to k Newton iterations for the whole batch, then the envs
+        MJX's stopping rule has not stopped continue (to ``iterations``) on a gathered sub-batch,
+        ``solve_tail`` of the batch at a time.  Same results as MJX's solve (same iterations per
+        env); a speed lever, since a vmapped batch otherwise pays its slowest env's iterations.
+        Unbatched (and under the CPU's sequential batching) it is MJX's solve.
+    solve_tail: the sub-batch of the compacted solve, as a share of the batch, in (0, 1].
     """
 
     iterations: int = fm.PhysicsOptions.iterations
@@ -75,6 +83,8 @@ class FetchConfig(EnvConfig):
     exact_finger_table: bool = True
     exact_object_contacts: bool = True
     physics_limit: float = 1e3
+    solve_head: int = 0
+    solve_tail: float = 0.0625
 
     def validate(self) -> None:
         for name in ("iterations", "ls_iterations", "substeps"):
@@ -90,6 +100,12 @@ class FetchConfig(EnvConfig):
                      "exact_object_contacts"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"Fetch: {name} must be a bool, got {getattr(self, name)!r}")
+        if type(self.solve_head) is not int or not (self.solve_head == 0 or 1 <= self.solve_head < self.iterations):
+            raise ValueError(f"Fetch: solve_head must be 0 (MJX's solve) or an int in [1, iterations - 1 = "
+                             f"{self.iterations - 1}], got {self.solve_head!r}")
+        if not isinstance(self.solve_tail, (int, float)) or isinstance(self.solve_tail, bool) \
+                or not 0.0 < self.solve_tail <= 1.0:
+            raise ValueError(f"Fetch: solve_tail must be a number in (0, 1], got {self.solve_tail!r}")
         if not isinstance(self.physics_limit, (int, float)) or not self.physics_limit > 0:
             raise ValueError(f"Fetch: physics_limit must be a positive number, got {self.physics_limit!r}")
 
@@ -172,10 +188,11 @@ class FetchEnv(GoalEnv):
         else:
             self._fwd_position = lambda d: mjx.fwd_position(self.mx, d)
         self._stale_kin = not task.block_gripper
-        # the constraint solve of physics_step, (mjx.Model, mjx.Data) -> mjx.Data: one place to swap in
-        # an instrumented or batched solver (benchmarks/fetch_solver_probe.py records what it needs);
-        # not reached by the all-off config, whose physics_step is plain mjx.step
-        self._solve = mjx.solve
+        # the constraint solve of physics_step, (mjx.Model, mjx.Data) -> mjx.Data: MJX's, or compacted
+        # under vmap (config.solve_head); benchmarks/fetch_solver_probe.py wraps it to record iterations.
+        # Not reached by the all-off config, whose physics_step is plain mjx.step
+        self._solve = (fsolver.make_compacted_solve(self.mx, config.solve_head, float(config.solve_tail))
+                       if config.solve_head else mjx.solve)
         assert m.neq == 1 and m.eq_type[0] == mujoco.mjtEq.mjEQ_WELD
         assert int(m.eq_obj2id[0]) == self.fetch.ids["gripper_body"] and m.body_mocapid[m.eq_obj1id[0]] == 0
         self._weld_body1 = int(m.eq_obj1id[0])
@@ -331,7 +348,8 @@ class FetchEnv(GoalEnv):
         when ``config.fast_kinematics`` (see ``envs/fetch/kinematics.py``).
         """
         m = self.mx
-        if not (self.config.weld_bias or self.config.fast_kinematics or self._contact_fix is not None):
+        if not (self.config.weld_bias or self.config.fast_kinematics or self._contact_fix is not None
+                or self.config.solve_head):
             return mjx.step(m, d)
         d = self._fwd_position(d)
         d = mjx.fwd_velocity(m, d)
