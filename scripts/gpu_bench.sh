@@ -223,6 +223,7 @@ push_fc3_head2_t250||benchmarks.fetch_throughput --T 10 --runs FetchPush:65536:s
 push_fc3_head3_t125||benchmarks.fetch_throughput --T 10 --runs FetchPush:65536:substeps=10,ls_iterations=4,finger_condim=3,solve_head=3,solve_tail=0.125
 push_fc3_head3_t062||benchmarks.fetch_throughput --T 10 --runs FetchPush:65536:substeps=10,ls_iterations=4,finger_condim=3,solve_head=3,solve_tail=0.0625
 push_fc3_head4_t062||benchmarks.fetch_throughput --T 10 --runs FetchPush:65536:substeps=10,ls_iterations=4,finger_condim=3,solve_head=4,solve_tail=0.0625
+push_fc3_head3_t125_131k||benchmarks.fetch_throughput --T 10 --runs FetchPush:131072:substeps=10,ls_iterations=4,finger_condim=3,solve_head=3,solve_tail=0.125
 JOBS
       python3 -m benchmarks.merge_results "$out/fetch_compact.json" /tmp/par/*.json ;;
     fetch_levers)
