@@ -50,7 +50,7 @@ def recording_solve(records: List[np.ndarray]):
 
     def solve(m, d):
         full = mjx.solve(m, d)
-        # each from scratch, not restarted from the previous one: a restart is what is measured against
+        # each from scratch (the fewest iterations that reach the full solve's qacc), not continued from the last
         partial = jnp.stack([mjx.solve(m.replace(opt=m.opt.replace(iterations=j)), d).qacc
                              for j in range(1, int(m.opt.iterations))])
         jax.debug.callback(lambda n: records.append(np.ravel(np.asarray(n))), fewest_iterations(partial, full.qacc))
